@@ -1,0 +1,24 @@
+# Every target creates .venv when it is missing, so a fresh clone needs no other step.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+# The real KITTI frames beside the checkout (never copied into it); tests needing them skip, with the reason,
+# where they are absent, and fail in CI.
+TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
+export TADP_KITTI_DIR
+
+.PHONY: setup test
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch first and pinned: the CPU wheel comes from local disk, any other spec pulls a CUDA build.
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q

@@ -1,0 +1,129 @@
+"""Each op alone through ``torch.onnx.export`` (dynamo, opset 18) with dynamic sizes, run in onnxruntime.
+
+Exported with one input, validated on others (a later failure in the full model can then be localised)."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from tadp.models.ops import sparse as sp
+from tadp.models.ops.deform_conv import DeformConv2d
+from conftest import load_frame, voxel_indices
+
+SHAPE = [41, 1600, 1408]
+
+
+def export(module, args, dynamic_shapes, path, input_names):
+    torch.onnx.export(module, args, path, dynamo=True, dynamic_shapes=dynamic_shapes, input_names=input_names,
+                      opset_version=18, verbose=False)
+    model = onnx.load(path)
+    onnx.checker.check_model(model, full_check=True)
+    domains = {node.domain for node in model.graph.node}
+    assert domains <= {"", "ai.onnx"}, f"non-standard operator domains {domains}"
+    assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) == 18
+    return ort.InferenceSession(path, providers=["CPUExecutionProvider"])
+
+
+class SparseChain(torch.nn.Module):
+    """A submanifold conv, a strided conv recording a key, and its inverse: every map kind once."""
+
+    def __init__(self):
+        super().__init__()
+        self.subm = sp.SubMConv3d(4, 8, 3, padding=1, indice_key="subm1")
+        self.down = sp.SparseConv3d(8, 16, 3, stride=2, padding=1, indice_key="down1")
+        self.up = sp.SparseInverseConv3d(16, 4, 3, indice_key="down1")
+
+    def forward(self, features, indices):
+        x = sp.SparseConvTensor(features, indices, SHAPE, 1)
+        a = self.subm(x)
+        b = self.down(a)
+        c = self.up(b)
+        return a.features, b.features, b.indices, c.features
+
+
+@pytest.fixture(scope="module")
+def sparse_session(tmp_path_factory):
+    torch.manual_seed(0)
+    module = SparseChain().eval()
+    rng = np.random.default_rng(0)
+    indices = np.unique(np.concatenate([np.zeros((500, 1)), rng.integers(0, SHAPE, (500, 3))], 1), axis=0)
+    indices = torch.from_numpy(indices.astype(np.int32))
+    n = torch.export.Dim("num_voxels", min=0)
+    path = str(tmp_path_factory.mktemp("onnx") / "sparse_chain.onnx")
+    session = export(module, (torch.randn(len(indices), 4), indices), ({0: n}, {0: n}), path,
+                     ["features", "indices"])
+    return module, session
+
+
+def check_sparse(module, session, indices: np.ndarray):
+    features = np.random.default_rng(1).standard_normal((len(indices), 4)).astype(np.float32)
+    with torch.no_grad():
+        expected = module(torch.from_numpy(features), torch.from_numpy(indices))
+    got = session.run(None, {"features": features, "indices": indices})
+    np.testing.assert_array_equal(got[2], expected[2].numpy())  # integer sites: identical, same order
+    for g, e in zip(got[:2] + got[3:], expected[:2] + expected[3:]):
+        assert g.shape == tuple(e.shape)
+        if g.size:
+            assert np.abs(g - e.numpy()).max() <= 1e-4
+
+
+@pytest.mark.parametrize("frame", ["000008", "000001"])
+def test_sparse_maps_and_gemm_on_real_frames(sparse_session, kitti_dir, frame):
+    check_sparse(*sparse_session, voxel_indices(load_frame(kitti_dir, frame)))
+
+
+@pytest.mark.parametrize("count", [0, 1, 2])
+def test_sparse_on_tiny_inputs(sparse_session, count):
+    indices = np.array([[0, 0, 0, 0], [0, 40, 1599, 1407]][:count], dtype=np.int32).reshape(-1, 4)
+    check_sparse(*sparse_session, indices)
+
+
+class DenseView(torch.nn.Module):
+    def forward(self, features, indices):
+        dense = sp.SparseConvTensor(features, indices, [2, 20, 16], 1).dense()
+        return dense.view(1, -1, 20, 16)
+
+
+def test_dense_exports(tmp_path):
+    rng = np.random.default_rng(2)
+    flat = rng.choice(2 * 20 * 16, 100, replace=False)
+    indices = np.stack([np.zeros_like(flat), flat // 320, flat // 16 % 20, flat % 16], 1).astype(np.int32)
+    n = torch.export.Dim("num_voxels", min=0)
+    session = export(DenseView(), (torch.randn(100, 3), torch.from_numpy(indices)), ({0: n}, {0: n}),
+                     str(tmp_path / "dense.onnx"), ["features", "indices"])
+    for count in (37, 0):
+        features = rng.standard_normal((count, 3)).astype(np.float32)
+        expected = DenseView()(torch.from_numpy(features), torch.from_numpy(indices[:count])).numpy()
+        np.testing.assert_array_equal(session.run(None, {"features": features, "indices": indices[:count]})[0],
+                                      expected)
+
+
+class Deform(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.offsets = torch.nn.Conv2d(8, 27, 3, padding=1)
+        self.dcn = DeformConv2d(8, 6, 3, padding=1)
+
+    def forward(self, x):
+        raw = self.offsets(x)
+        offset, mask = raw[:, :18], torch.sigmoid(raw[:, 18:])
+        return self.dcn(x, 3.0 * offset, mask)
+
+
+def test_deform_conv_exports_with_dynamic_size(tmp_path):
+    torch.manual_seed(0)
+    module = Deform().eval()
+    h, w = torch.export.Dim("height", min=2, max=512), torch.export.Dim("width", min=2, max=512)
+    session = export(module, (torch.randn(1, 8, 20, 24),), ({2: h, 3: w},), str(tmp_path / "dcn.onnx"), ["x"])
+    ops = {node.op_type for node in onnx.load(str(tmp_path / "dcn.onnx")).graph.node}
+    assert "GridSample" in ops and "DeformConv" not in ops
+    for shape in [(1, 8, 33, 17), (1, 8, 200, 176)]:
+        x = torch.randn(shape)
+        with torch.no_grad():
+            expected = module(x).numpy()
+        got = session.run(None, {"x": x.numpy()})[0]
+        assert np.abs(got - expected).max() <= 1e-4
