@@ -14,6 +14,42 @@ def _bench_ops(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def _default_frame() -> str | None:
+    import os
+    from pathlib import Path
+
+    root = os.environ.get("TADP_KITTI_DIR")
+    frame = Path(root) / "velodyne" / "000008.bin" if root else None
+    return str(frame) if frame is not None and frame.exists() else None
+
+
+def _info(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from tadp.models import build_model
+    from tadp.models.info import sparse_pair_flops, stage_costs
+
+    frame = args.frame or _default_frame()
+    if frame is None:
+        raise SystemExit("tadp info: give --frame FILE.bin (or set TADP_KITTI_DIR to the KITTI folder)")
+    torch.set_num_threads(args.threads)
+    model = build_model(args.preset, args.checkpoint)
+    points = torch.from_numpy(np.fromfile(frame, dtype=np.float32).reshape(-1, 4))
+    costs = stage_costs(model, points)
+    total_params = sum(c.parameters for c in costs)
+    print(f"{args.preset}: {total_params:,} parameters; frame {frame} ({len(points)} points), "
+          f"{args.threads} threads")
+    print("| stage | parameters | GFLOP | ms (torch eager) |")
+    print("|---|---|---|---|")
+    for c in costs:
+        print(f"| {c.name} | {c.parameters:,} | {c.flops / 1e9:.2f} | {c.milliseconds:.1f} |")
+    print(f"| total | {total_params:,} | {sum(c.flops for c in costs) / 1e9:.2f} | "
+          f"{sum(c.milliseconds for c in costs):.1f} |")
+    print(f"sparse backbone on real neighbour pairs only: {sparse_pair_flops(model, points) / 1e9:.2f} GFLOP")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
@@ -25,6 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench_ops.add_argument("--threads", type=int, default=2, help="threads for torch and onnxruntime (spconv: 1)")
     bench_ops.add_argument("--repeat", type=int, default=10, help="timed runs per contender (median reported)")
     bench_ops.set_defaults(run=_bench_ops)
+
+    info = commands.add_parser("info", help="parameters and FLOPs per stage of a preset, on a real frame")
+    info.add_argument("--preset", default="tadp_kitti_car")
+    info.add_argument("--checkpoint", default=None, help=".safetensors or OpenPCDet .pth (weights only)")
+    info.add_argument("--frame", default=None, help="KITTI .bin (default: 000008 under $TADP_KITTI_DIR)")
+    info.add_argument("--threads", type=int, default=2)
+    info.set_defaults(run=_info)
     return parser
 
 

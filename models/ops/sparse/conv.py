@@ -147,9 +147,12 @@ class _SparseConv3d(SparseModule):
             return inverse_index_map(recorded)
         if self.subm:
             if recorded is not None:
-                if not recorded.subm or recorded.geometry != self.geometry:
-                    raise ValueError(f"indice_key {self.indice_key!r} is shared by submanifold convolutions "
-                                     f"of different geometry or kind")
+                # As spconv: kernel and dilation must agree; padding means nothing to a submanifold conv.
+                same = (recorded.geometry.kernel_size == self.geometry.kernel_size
+                        and recorded.geometry.dilation == self.geometry.dilation)
+                if not recorded.subm or not same:
+                    raise ValueError(f"indice_key {self.indice_key!r} is shared by convolutions of different "
+                                     f"kind, kernel or dilation")
                 return recorded
             built = submanifold_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry)
         else:

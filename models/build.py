@@ -1,0 +1,88 @@
+"""``build_model``: a preset (or config) and an optional checkpoint to a ready :class:`Detector`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from .anchors import anchors_per_location, generate_anchors
+from .config import DetectorConfig, SecondNeckConfig, TADHConfig, preset
+from .detector import Detector
+from .heads import TADH, AnchorHeadSingle
+from .second_neck import BaseBEVBackbone
+from .sparse_backbone import VoxelBackBone8x
+from .tadp_neck import TADPNeck
+from .voxelizer import Voxelizer
+
+__all__ = ["build_model", "load_checkpoint", "CheckpointError"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not fit the model: missing or unexpected keys, or shapes that differ."""
+
+
+def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = None, seed: int = 0) -> Detector:
+    """Build a detector from a preset name (``tadp_kitti_car``, ``second_kitti_car``, ``second_tadh_kitti_car``,
+    ``tiny``) or a :class:`DetectorConfig`. Without a checkpoint the weights are a fixed-seed initialisation.
+    Returned in eval mode."""
+    if isinstance(config, str):
+        config = preset(config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        voxelizer = Voxelizer(config.voxel)
+        backbone_3d = VoxelBackBone8x(config.backbone, 4, config.voxel.grid_size)
+        if isinstance(config.neck, SecondNeckConfig):
+            neck = BaseBEVBackbone(config.neck, backbone_3d.bev_channels)
+            geometric_channels = None
+        else:
+            neck = TADPNeck(config.neck, backbone_3d.bev_channels)
+            geometric_channels = neck.geometric_channels
+        num_anchors = anchors_per_location(config.anchors)
+        num_classes = len(config.class_names)
+        bins = config.post.num_dir_bins
+        if isinstance(config.head, TADHConfig):
+            head = TADH(config.head, neck.out_channels, num_anchors, num_classes, bins, geometric_channels)
+        else:
+            head = AnchorHeadSingle(neck.out_channels, num_anchors, num_classes, bins)
+        anchors = generate_anchors(config.anchors, config.voxel.point_range, config.bev_shape)
+        model = Detector(config, voxelizer, backbone_3d, neck, head, anchors)
+    if checkpoint is not None:
+        load_checkpoint(model, checkpoint)
+    return model.eval()
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """Tensors of a checkpoint: ``.safetensors``, or a torch file read with ``weights_only=True`` (no code runs);
+    OpenPCDet's ``{"model_state": ...}`` wrapper is unwrapped."""
+    path = Path(path)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(data, dict) and "model_state" in data:
+        data = data["model_state"]
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: expected a state dict, found {type(data).__name__}")
+    return data
+
+
+def load_checkpoint(model: Detector, checkpoint: str | Path | dict[str, torch.Tensor]) -> None:
+    """Load weights strictly; raises :class:`CheckpointError` naming what does not fit.
+
+    Keys follow OpenPCDet (``backbone_3d.*``, ``backbone_2d.*``, ``dense_head.*``); spconv 1.x weight layouts
+    are transposed on load; OpenPCDet's ``global_step`` entry is ignored."""
+    state = read_state_dict(checkpoint) if not isinstance(checkpoint, dict) else dict(checkpoint)
+    state.pop("global_step", None)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint does not fit {model.config.name}: missing {missing[:8]}"
+                              f"{' ...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}"
+                              f"{' ...' if len(unexpected) > 8 else ''}")
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as error:  # shape mismatches
+        raise CheckpointError(f"checkpoint does not fit {model.config.name}: {error}") from None

@@ -1,0 +1,120 @@
+"""The single-stage detector: voxelizer -> sparse backbone -> BEV neck -> head -> decoding."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .box_coder import apply_direction, decode_boxes
+from .config import DetectorConfig
+from .heads import HeadMaps
+from .ops import sparse as spconv
+from .sparse_backbone import VoxelBackBone8x, height_compression
+from .voxelizer import Voxelizer
+
+__all__ = ["Detector", "Detections"]
+
+
+@dataclass
+class Detections:
+    """Decoded boxes of one cloud, before NMS.
+
+    Attributes:
+        boxes (Tensor[M, 7]): x, y, z, l, w, h, yaw in the LiDAR frame (z at the box centre; metres, radians).
+        scores (Tensor[M]): final scores, descending.
+        labels (Tensor[M], int64): index into ``config.class_names``.
+    """
+
+    boxes: torch.Tensor
+    scores: torch.Tensor
+    labels: torch.Tensor
+
+
+class Detector(nn.Module):
+    """Plain composition of built parts (see :func:`tadp.models.build_model` for the presets).
+
+    ``forward(clouds)`` is the training forward and returns the raw :class:`HeadMaps`; ``predict(points)`` is the
+    inference contract the ONNX graph has. The stages are separate methods so an exporter or a parity check can
+    expose each one: :meth:`voxelize`, :meth:`bev_map`, :meth:`neck`, :meth:`head`, :meth:`decode`.
+    """
+
+    def __init__(self, config: DetectorConfig, voxelizer: Voxelizer, backbone_3d: VoxelBackBone8x,
+                 backbone_2d: nn.Module, dense_head: nn.Module, anchors: torch.Tensor):
+        super().__init__()
+        self.config = config
+        self.voxelizer = voxelizer
+        self.backbone_3d = backbone_3d
+        self.backbone_2d = backbone_2d
+        self.dense_head = dense_head
+        self.register_buffer("anchors", anchors, persistent=False)  # [H * W * A, 7]
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.config.class_names)
+
+    def voxelize(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """points (Tensor[N, 4]) -> features (Tensor[V, 4]), coords (Tensor[V, 3] int32, (z, y, x))."""
+        return self.voxelizer(points)
+
+    def bev_map(self, features: torch.Tensor, indices: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """Voxel features ``[V, 4]`` at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``."""
+        x = spconv.SparseConvTensor(features, indices, self.backbone_3d.sparse_shape, batch_size)
+        return height_compression(self.backbone_3d(x))
+
+    def neck(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """BEV map -> (features for the head, geometric-branch features or None)."""
+        out = self.backbone_2d(bev)
+        return out if isinstance(out, tuple) else (out, None)
+
+    def head(self, features: torch.Tensor, geometric: torch.Tensor | None) -> HeadMaps:
+        return self.dense_head(features, geometric)
+
+    def forward(self, clouds: list[torch.Tensor]) -> HeadMaps:
+        """Training forward: a batch of clouds (each ``[N_i, 4]``) -> raw head maps with batch ``len(clouds)``."""
+        features, indices = [], []
+        for b, points in enumerate(clouds):
+            f, coords = self.voxelize(points)
+            features.append(f)
+            indices.append(torch.cat([torch.full_like(coords[:, :1], b), coords], dim=1))
+        bev = self.bev_map(torch.cat(features), torch.cat(indices), len(clouds))
+        return self.head(*self.neck(bev))
+
+    def maps_for_points(self, points: torch.Tensor) -> HeadMaps:
+        """Head maps of one cloud (batch 1), without decoding."""
+        features, coords = self.voxelize(points)
+        indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+        return self.head(*self.neck(self.bev_map(features, indices, 1)))
+
+    def decode(self, maps: HeadMaps) -> Detections:
+        """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first.
+
+        The final score is the best class probability, IoU-rectified (CIA-SSD) when the head predicts IoU."""
+        post = self.config.post
+        num_anchors = self.anchors.shape[0]
+
+        def per_anchor(t: torch.Tensor, k: int) -> torch.Tensor:  # [1, A * k, H, W] -> [H * W * A, k]
+            return t[0].permute(1, 2, 0).reshape(num_anchors, k)
+
+        probs = per_anchor(maps.cls_probs, self.num_classes)
+        scores, labels = probs.max(dim=1)
+        if maps.iou is not None:
+            quality = torch.clamp((per_anchor(maps.iou, 1)[:, 0] + 1) * 0.5, 0.0, 1.0)
+            scores = scores * quality ** post.iou_power
+        top_scores, top = torch.topk(scores, min(post.pre_nms_top_k, num_anchors))
+        keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
+        top_scores, top = top_scores.index_select(0, keep), top.index_select(0, keep)
+        anchors = self.anchors.index_select(0, top)
+        boxes = decode_boxes(per_anchor(maps.box, 7).index_select(0, top), anchors)
+        direction = per_anchor(maps.dir, post.num_dir_bins).index_select(0, top).argmax(dim=1)
+        yaw = apply_direction(boxes[:, 6], direction, post.num_dir_bins, post.dir_offset, post.dir_limit_offset)
+        boxes = torch.cat([boxes[:, :6], yaw[:, None]], dim=1)
+        return Detections(boxes, top_scores, labels.index_select(0, top))
+
+    def predict(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """points (Tensor[N, 4]: x, y, z, reflectance) -> boxes [M, 7], scores [M], labels [M].
+
+        Decoded boxes before NMS, after the score threshold and top-K: exactly the ONNX graph's contract."""
+        detections = self.decode(self.maps_for_points(points))
+        return detections.boxes, detections.scores, detections.labels

@@ -1,0 +1,27 @@
+"""Small conv building blocks shared by the neck and head."""
+
+from __future__ import annotations
+
+from torch import nn
+
+__all__ = ["conv_bn", "conv_bn_relu", "deconv_bn_relu"]
+
+
+def _bn(channels: int) -> nn.BatchNorm2d:
+    return nn.BatchNorm2d(channels, eps=1e-3, momentum=0.01)
+
+
+def conv_bn(in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> nn.Sequential:
+    """Conv (same padding, no bias) -> BatchNorm."""
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, kernel_size, stride, kernel_size // 2, bias=False),
+                         _bn(out_channels))
+
+
+def conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(*conv_bn(in_channels, out_channels, kernel_size, stride), nn.ReLU())
+
+
+def deconv_bn_relu(in_channels: int, out_channels: int, stride: int) -> nn.Sequential:
+    """Transposed conv with kernel = stride: upsamples by ``stride`` exactly."""
+    return nn.Sequential(nn.ConvTranspose2d(in_channels, out_channels, stride, stride, bias=False),
+                         _bn(out_channels), nn.ReLU())

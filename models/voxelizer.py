@@ -1,0 +1,92 @@
+"""Points to voxels (the mean-VFE of SECOND), in torch ops that export to standard ONNX without sorting."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import VoxelConfig
+
+__all__ = ["Voxelizer"]
+
+
+class Voxelizer(nn.Module):
+    """Averages the points of each non-empty voxel.
+
+    Semantics (spconv's ``PointToVoxel`` / OpenPCDet's generator): points outside ``point_range`` (lower bound
+    inclusive, upper exclusive) or with a non-finite coordinate are dropped; voxels are numbered in the order in
+    which their first point appears in the input; a voxel keeps its first ``max_points_per_voxel`` points in
+    input order; voxels past the cap (``max_voxels_train`` in training, ``max_voxels_infer`` otherwise) are
+    dropped. The result is deterministic and needs no sort: the first point of each voxel comes from a
+    scatter-min, and the k-th from k rounds of it over the points not yet taken.
+
+    Args:
+        points (Tensor[N, 4]): x, y, z, reflectance.
+
+    Returns:
+        features (Tensor[V, 4]): mean of each voxel's kept points.
+        coords (Tensor[V, 3], int32): voxel cell ``(z, y, x)``.
+    """
+
+    def __init__(self, config: VoxelConfig):
+        super().__init__()
+        self.config = config
+        self.register_buffer("low", torch.tensor(config.point_range[:3], dtype=torch.float32), persistent=False)
+        self.register_buffer("high", torch.tensor(config.point_range[3:], dtype=torch.float32), persistent=False)
+        self.register_buffer("size", torch.tensor(config.voxel_size, dtype=torch.float32), persistent=False)
+        self.register_buffer("cells", torch.tensor(config.grid_size), persistent=False)
+
+    @property
+    def max_voxels(self) -> int:
+        return self.config.max_voxels_train if self.training else self.config.max_voxels_infer
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if points.ndim != 2 or points.shape[1] < 4:
+            raise ValueError(f"points must be [N, 4] (x, y, z, reflectance), got {tuple(points.shape)}")
+        points = points[:, :4]
+        xyz = points[:, :3]
+        inside = ((xyz >= self.low) & (xyz < self.high)).all(dim=1)  # NaN compares false: dropped here
+        inside = inside & torch.isfinite(points[:, 3])
+        points = points.index_select(0, torch.nonzero(inside).squeeze(1))
+        num_points = points.shape[0]
+        # Offsets are >= 0 here, so truncation is floor; the clamp guards the rounding at the upper edge.
+        cell = ((points[:, :3] - self.low) / self.size).long()
+        cell = torch.minimum(cell, self.cells - 1)
+        size_x, size_y, size_z = self.config.grid_size
+
+        # Compact ids of the occupied bird's-eye columns (a 1600 x 1408 table is small; the 90M-cell 3-D grid is not).
+        column = cell[:, 1] * size_x + cell[:, 0]
+        occupied = torch.zeros(size_x * size_y, dtype=torch.uint8, device=points.device)
+        occupied = occupied.index_put((column,), torch.ones_like(column, dtype=torch.uint8))
+        columns = torch.nonzero(occupied).squeeze(1)
+        column_id = torch.zeros(size_x * size_y, dtype=torch.long, device=points.device)
+        column_id = column_id.index_put((columns,), torch.arange(columns.shape[0], device=points.device))
+        slot = column_id[column] * size_z + cell[:, 2]  # one slot per (column, z) voxel
+
+        order = torch.arange(num_points, device=points.device)
+        first = torch.zeros(columns.shape[0] * size_z, dtype=torch.long, device=points.device) + num_points
+        first = first.scatter_reduce(0, slot, order, reduce="amin")
+        # A point is its voxel's first exactly when it is the minimum of its slot; NonZero then lists the voxels
+        # in order of first appearance.
+        first_points = torch.nonzero(first[slot] == order).squeeze(1)[: self.max_voxels]
+        num_voxels = first_points.shape[0]
+        dropped = num_voxels  # id of a spare voxel that collects points of voxels past the cap
+        voxel_of_slot = torch.zeros_like(first) + dropped
+        voxel_of_slot = voxel_of_slot.index_put((slot[first_points],),
+                                                torch.arange(num_voxels, device=points.device))
+        voxel_of_point = voxel_of_slot[slot]
+
+        padded = torch.cat([points, points.new_zeros(1, 4)], dim=0)
+        sums = points.new_zeros(num_voxels + 1, 4)
+        counts = points.new_zeros(num_voxels + 1)
+        taken = torch.zeros(num_points, dtype=torch.bool, device=points.device)
+        for _ in range(self.config.max_points_per_voxel):
+            candidate = torch.where(taken, num_points, order)
+            pick = torch.zeros(num_voxels + 1, dtype=torch.long, device=points.device) + num_points
+            pick = pick.scatter_reduce(0, voxel_of_point, candidate, reduce="amin")
+            sums = sums + padded.index_select(0, pick)
+            counts = counts + (pick < num_points).to(points.dtype)
+            taken = taken | (pick.index_select(0, voxel_of_point) == order)
+        features = sums[:num_voxels] / torch.clamp(counts[:num_voxels], min=1.0)[:, None]
+        coords = cell.index_select(0, first_points).flip(1).int()
+        return features, coords
