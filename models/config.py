@@ -177,6 +177,19 @@ def second_tadh_kitti_car() -> DetectorConfig:
                           head=TADHConfig(height_attention=False))
 
 
+def tadp_lite_kitti_car() -> DetectorConfig:
+    """TADP at reduced size, the shipped trained model: 0.1 m voxels in x and y (704 x 800 x 40, BEV 88 x 100)
+    and about a quarter of the widths, so that it trains on two CPU cores in about an hour. Same architecture,
+    range and anchors as ``tadp_kitti_car``."""
+    return DetectorConfig(
+        name="tadp_lite_kitti_car",
+        voxel=VoxelConfig(voxel_size=(0.1, 0.1, 0.1)),
+        backbone=SparseBackboneConfig(channels=(8, 16, 32, 32), out_channels=64),
+        neck=TFRANeckConfig(branch_channels=(32, 64, 128), unified_channels=64),
+        head=TADHConfig(stack_channels=32),
+    )
+
+
 def tiny() -> DetectorConfig:
     """The TADP architecture at small widths and range, for fast tests: a 256 x 256 x 40 grid."""
     return DetectorConfig(
@@ -189,7 +202,8 @@ def tiny() -> DetectorConfig:
     )
 
 
-PRESETS = {f.__name__: f for f in (tadp_kitti_car, second_kitti_car, second_tadh_kitti_car, tiny)}
+PRESETS = {f.__name__: f for f in (tadp_kitti_car, tadp_lite_kitti_car, second_kitti_car, second_tadh_kitti_car,
+                                   tiny)}
 
 
 def preset(name: str) -> DetectorConfig:

@@ -50,6 +50,24 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _synth(args: argparse.Namespace) -> int:
+    from tadp.models.training.synth import write_dataset
+
+    out = write_dataset(args.out, args.frames, args.seed)
+    print(f"wrote {args.frames} frames (seed {args.seed}) to {out}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from tadp.models.training.train import TrainConfig, train
+
+    config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
+                         lr_decay_every=args.lr_decay_every, seed=args.seed, threads=args.threads,
+                         max_minutes=args.max_minutes, val_frames=args.val_frames)
+    train(args.preset, args.data, args.out, config, resume=args.resume)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
@@ -68,6 +86,28 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--frame", default=None, help="KITTI .bin (default: 000008 under $TADP_KITTI_DIR)")
     info.add_argument("--threads", type=int, default=2)
     info.set_defaults(run=_info)
+
+    synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
+    synth.add_argument("--out", required=True)
+    synth.add_argument("--frames", type=int, required=True)
+    synth.add_argument("--seed", type=int, default=0)
+    synth.set_defaults(run=_synth)
+
+    train = commands.add_parser("train", help="train a preset on a KITTI-format folder")
+    train.add_argument("--preset", default="tadp_lite_kitti_car")
+    train.add_argument("--data", required=True, help="folder with velodyne/ label_2/ calib/")
+    train.add_argument("--out", default="runs/train", help="checkpoint folder (last.safetensors, .json)")
+    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--batch-size", type=int, default=4)
+    train.add_argument("--lr", type=float, default=0.003)
+    train.add_argument("--lr-decay", type=float, default=0.4)
+    train.add_argument("--lr-decay-every", type=int, default=10, help="epochs between decays")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--threads", type=int, default=1)
+    train.add_argument("--max-minutes", type=float, default=None, help="stop and save after this much time")
+    train.add_argument("--val-frames", type=int, default=0, help="hold out the last N frames for validation AP")
+    train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
+    train.set_defaults(run=_train)
     return parser
 
 

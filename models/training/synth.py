@@ -1,0 +1,355 @@
+"""Synthetic LiDAR scenes written in the KITTI object format (velodyne/, label_2/, calib/).
+
+A 64-beam spinning LiDAR with HDL-64E geometry (two blocks of 32 lasers, +2 to -8.33 and -8.83 to -24.9
+degrees; mounted 1.73 m above the road; 0.08 degree azimuth step over the front half-turn) is ray-cast against a
+street: a gently sloped road, kerbs and sidewalks, building walls, poles, trees and bushes, parked rows and
+traffic of cars built from a body, a cabin and four wheels (rays pass under the body between the wheels),
+vans, pedestrians and cyclists. Range noise, dropout (more at range and on glass) and intensity per material
+follow. Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
+from its projection into image 2 with the real KITTI calibration of the 2011_09_26 drive.
+
+Everything is vectorised over rays; each box is tested only against the azimuth columns it spans.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tadp.runtime.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, lidar_to_camera_boxes,
+                                write_labels)
+
+__all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "SceneObject"]
+
+SYNTH_VERSION = "1"
+SENSOR_HEIGHT = 1.73
+MAX_RANGE = 120.0
+
+# The 2011_09_26 calibration (KITTI raw data), shared by most object-benchmark frames.
+KITTI_CALIBRATION = Calibration(
+    P2=np.array([[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791],
+                 [0.0, 0.0, 1.0, 0.002745884]]),
+    R0_rect=np.array([[0.9999239, 0.00983776, -0.007445048], [-0.009869795, 0.9999421, -0.004278459],
+                      [0.007402527, 0.004351614, 0.9999631]]),
+    Tr_velo_to_cam=np.array([[0.007533745, -0.9999714, -0.000616602, -0.004069766],
+                             [0.01480249, 0.0007280733, -0.9998902, -0.07631618],
+                             [0.9998621, 0.00752379, 0.01480755, -0.2717806]]),
+)
+
+ELEVATIONS = np.radians(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]))
+AZIMUTH_STEP = math.radians(0.08)
+AZIMUTHS = np.arange(-math.pi / 2, math.pi / 2, AZIMUTH_STEP)
+
+
+@dataclass
+class SceneObject:
+    """A labelled object: its label box (LiDAR frame, ``x, y, z, l, w, h, yaw``) and the primitive boxes it is
+    built from (each ``[x, y, z, l, w, h, yaw, reflectance, glass]``)."""
+
+    kind: str  # Car, Van, Pedestrian, Cyclist, or clutter
+    box: np.ndarray
+    parts: list = field(default_factory=list)
+
+
+def _car_parts(box: np.ndarray, rng: np.random.Generator, van: bool) -> list:
+    x, y, z, l, w, h, yaw = box
+    bottom = z - h / 2
+    c, s = math.cos(yaw), math.sin(yaw)
+    paint = rng.uniform(0.04, 0.6)
+
+    def part(dx, dy, z0, z1, pl, pw, reflect, glass=0.0):
+        return np.array([x + dx * c - dy * s, y + dx * s + dy * c, bottom + (z0 + z1) / 2, pl, pw, z1 - z0, yaw,
+                         reflect, glass])
+
+    clearance = rng.uniform(0.22, 0.32)
+    wheel = rng.uniform(0.58, 0.68)
+    body_top = h * (rng.uniform(0.7, 0.8) if van else rng.uniform(0.5, 0.6))
+    parts = [part(0, 0, clearance, body_top, l, w, paint)]
+    cabin_len = l * (rng.uniform(0.7, 0.85) if van else rng.uniform(0.45, 0.6))
+    cabin_shift = -l * (0.05 if van else rng.uniform(0.0, 0.1))
+    parts.append(part(cabin_shift, 0, body_top, h, cabin_len, w * rng.uniform(0.85, 0.95),
+                      rng.uniform(0.03, 0.15), glass=0.5))
+    for fx in (1, -1):
+        for fy in (1, -1):
+            parts.append(part(fx * (l / 2 - 0.15 - wheel / 2), fy * (w / 2 - 0.11), 0.0, wheel, wheel, 0.22,
+                              rng.uniform(0.02, 0.1)))
+    return parts
+
+
+def _person_parts(box: np.ndarray, rng: np.random.Generator) -> list:
+    x, y, z, l, w, h, yaw = box
+    bottom = z - h / 2
+    reflect = rng.uniform(0.1, 0.5)
+    legs = np.array([x, y, bottom + 0.45 * h / 2, l * 0.6, w * 0.8, 0.45 * h, yaw, reflect, 0])
+    torso = np.array([x, y, bottom + 0.45 * h + 0.4 * h / 2, l, w, 0.4 * h, yaw, reflect, 0])
+    head = np.array([x, y, bottom + 0.85 * h + 0.15 * h / 2, 0.22, 0.2, 0.15 * h, yaw, rng.uniform(0.1, 0.3), 0])
+    return [legs, torso, head]
+
+
+def _cyclist_parts(box: np.ndarray, rng: np.random.Generator) -> list:
+    x, y, z, l, w, h, yaw = box
+    bottom = z - h / 2
+    bike = np.array([x, y, bottom + 0.5, l, 0.12, 1.0, yaw, rng.uniform(0.2, 0.6), 0])
+    rider = np.array([x, y, bottom + 1.0 + (h - 1.0) / 2, 0.5, w, h - 1.0, yaw, rng.uniform(0.1, 0.5), 0])
+    return [bike, rider]
+
+
+class _Street:
+    """The layout: road axis, ground slope, kerb offsets."""
+
+    def __init__(self, rng: np.random.Generator):
+        self.heading = rng.uniform(-0.12, 0.12)
+        self.offset = rng.uniform(-1.5, 1.5)  # road centre relative to the sensor, across the road
+        self.half_width = rng.uniform(3.5, 7.5)
+        self.sidewalk = rng.uniform(2.0, 4.5)
+        self.kerb = rng.uniform(0.08, 0.16)
+        self.slope = rng.normal(0, 0.015, 2)
+
+    def ground_z(self, x, y):
+        return -SENSOR_HEIGHT + self.slope[0] * x + self.slope[1] * y
+
+    def to_world(self, along, across):
+        """Street coordinates (along the road, across it from its centre) -> LiDAR x, y."""
+        c, s = math.cos(self.heading), math.sin(self.heading)
+        across = across + self.offset
+        return along * c - across * s, along * s + across * c
+
+
+def _free(candidate: np.ndarray, placed: list[np.ndarray], margin: float = 0.3) -> bool:
+    for other in placed:
+        if np.hypot(*(candidate[:2] - other[:2])) < (np.hypot(candidate[3], candidate[4]) + np.hypot(other[3], other[4])) / 2 + margin:
+            return False
+    return True
+
+
+def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[np.ndarray]]:
+    street = _Street(rng)
+    objects: list[SceneObject] = []
+    placed: list[np.ndarray] = []
+    static: list[np.ndarray] = []  # clutter primitives, unlabelled
+
+    def add(kind, along, across, l, w, h, yaw):
+        x, y = street.to_world(along, across)
+        z = street.ground_z(x, y) + h / 2
+        if kind in ("Car", "Van", "Pedestrian", "Cyclist") and abs(street.offset + across) <= street.half_width:
+            pass
+        if abs(across) > street.half_width:  # on the sidewalk
+            z += street.kerb
+        box = np.array([x, y, z, l, w, h, yaw + street.heading])
+        if np.hypot(x, y) < 3.5 or not _free(box, placed):
+            return
+        placed.append(box)
+        parts = (_car_parts(box, rng, kind == "Van") if kind in ("Car", "Van")
+                 else _person_parts(box, rng) if kind == "Pedestrian" else _cyclist_parts(box, rng))
+        objects.append(SceneObject(kind, box, parts))
+
+    def car_size(van=False):
+        if van:
+            return rng.normal(5.1, 0.3), rng.normal(1.95, 0.1), rng.normal(2.1, 0.15)
+        return (np.clip(rng.normal(3.88, 0.43), 3.0, 5.2), np.clip(rng.normal(1.63, 0.10), 1.4, 1.95),
+                np.clip(rng.normal(1.53, 0.14), 1.3, 1.9))
+
+    # Parked rows along both kerbs, parallel or (sometimes) perpendicular.
+    for side in (-1, 1):
+        perpendicular = rng.random() < 0.2
+        along = rng.uniform(-5, 8)
+        while along < 75:
+            van = rng.random() < 0.08
+            l, w, h = car_size(van)
+            if rng.random() < 0.75:
+                across = side * (street.half_width - (l if perpendicular else w) / 2 - rng.uniform(0.1, 0.5))
+                yaw = (math.pi / 2 if perpendicular else 0.0) + rng.normal(0, 0.06) + (math.pi if rng.random() < 0.3 else 0)
+                add("Van" if van else "Car", along, across, l, w, h, yaw)
+            along += (w if perpendicular else l) + rng.uniform(0.5, 6.0 if rng.random() < 0.7 else 15.0)
+    # Traffic in two lanes each way.
+    for _ in range(rng.integers(0, 7)):
+        lane = rng.choice([-1, 1]) * rng.uniform(0.5, 0.75) * street.half_width
+        l, w, h = car_size(rng.random() < 0.05)
+        yaw = (0.0 if lane < 0 else math.pi) + rng.normal(0, 0.05)
+        add("Car", rng.uniform(4, 72), lane, l, w, h, yaw)
+    # Cars at any heading: driveways, a car park, a crossing street.
+    for _ in range(rng.integers(0, 5)):
+        l, w, h = car_size()
+        add("Car", rng.uniform(5, 65), rng.choice([-1, 1]) * rng.uniform(street.half_width + 1.5,
+                                                                         street.half_width + 14), l, w, h,
+            rng.uniform(-math.pi, math.pi))
+    for _ in range(rng.integers(0, 6)):
+        add("Pedestrian", rng.uniform(3, 50), rng.choice([-1, 1]) * (street.half_width + rng.uniform(0.5, street.sidewalk)),
+            rng.uniform(0.5, 0.9), rng.uniform(0.45, 0.7), rng.uniform(1.5, 1.9), rng.uniform(-math.pi, math.pi))
+    for _ in range(rng.integers(0, 3)):
+        add("Cyclist", rng.uniform(5, 50), rng.choice([-1, 1]) * (street.half_width - rng.uniform(0.4, 1.0)),
+            rng.uniform(1.5, 1.9), rng.uniform(0.5, 0.7), rng.uniform(1.6, 1.85), rng.choice([0.0, math.pi]))
+
+    # Clutter: kerbs and sidewalks, walls with gaps, poles, trees, bushes.
+    for side in (-1, 1):
+        across = side * (street.half_width + street.sidewalk / 2)
+        x, y = street.to_world(40, across)
+        z = street.ground_z(x, y) + street.kerb / 2
+        static.append(np.array([x, y, z, 200, street.sidewalk, street.kerb, street.heading, 0.3, 0]))
+        along = rng.uniform(-10, 5)
+        while along < 90:
+            length = rng.uniform(4, 30)
+            if rng.random() < 0.8:
+                depth_off = street.half_width + street.sidewalk + rng.uniform(0.2, 6)
+                height = rng.uniform(2.5, 10)
+                x, y = street.to_world(along + length / 2, side * depth_off)
+                static.append(np.array([x, y, street.ground_z(x, y) + height / 2, length, 0.4, height,
+                                        street.heading, rng.uniform(0.15, 0.5), 0]))
+            along += length + rng.uniform(0, 8)
+        for along in np.arange(rng.uniform(0, 15), 80, rng.uniform(12, 30)):
+            x, y = street.to_world(along, side * (street.half_width + 0.4))
+            height = rng.uniform(3, 7)
+            static.append(np.array([x, y, street.ground_z(x, y) + height / 2, 0.2, 0.2, height, 0,
+                                    rng.uniform(0.3, 0.7), 0]))
+        for _ in range(rng.integers(0, 8)):
+            along = rng.uniform(0, 70)
+            x, y = street.to_world(along, side * (street.half_width + rng.uniform(0.8, street.sidewalk)))
+            if rng.random() < 0.5:  # tree: trunk and crown
+                static.append(np.array([x, y, street.ground_z(x, y) + 1.25, 0.3, 0.3, 2.5, 0, 0.25, 0]))
+                size = rng.uniform(2, 4)
+                static.append(np.array([x, y, street.ground_z(x, y) + 2.5 + size / 2, size, size, size,
+                                        rng.uniform(0, 1), rng.uniform(0.1, 0.4), 0.6]))
+            else:  # bush: a few small boxes
+                for _ in range(rng.integers(2, 5)):
+                    size = rng.uniform(0.5, 1.4)
+                    static.append(np.array([x + rng.normal(0, 0.6), y + rng.normal(0, 0.6),
+                                            street.ground_z(x, y) + size / 2, size, size, size, rng.uniform(0, 1),
+                                            rng.uniform(0.1, 0.4), 0.4]))
+    return street, objects, static
+
+
+def _ray_directions() -> np.ndarray:
+    """``[64, A, 3]`` unit ray directions (beam, azimuth)."""
+    el, az = np.meshgrid(ELEVATIONS, AZIMUTHS, indexing="ij")
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+
+
+_DIRECTIONS = _ray_directions()
+
+
+def _cast_box(part: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hit distances of the rays through one oriented box, restricted to the azimuth columns it spans.
+
+    Returns the column slice and, for those columns, the hit distance (inf where missed)."""
+    x, y, z, l, w, h, yaw = part[:7]
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = np.array([[x + dx * c - dy * s, y + dx * s + dy * c] for dx in (-l / 2, l / 2) for dy in (-w / 2, w / 2)])
+    angles = np.arctan2(corners[:, 1], corners[:, 0])
+    if np.hypot(x, y) < np.hypot(l, w) / 2 or angles.max() - angles.min() > math.pi:
+        return slice(0, 0), np.zeros((64, 0)), np.zeros((64, 0))
+    lo = int(np.searchsorted(AZIMUTHS, angles.min()))
+    hi = int(np.searchsorted(AZIMUTHS, angles.max()))
+    columns = slice(max(lo - 1, 0), min(hi + 1, len(AZIMUTHS)))
+    d = _DIRECTIONS[:, columns]
+    # Ray origin is the sensor (0, 0, 0); express the rays in the box frame.
+    ox, oy, oz = -x * c - y * s, x * s - y * c, -z
+    dx = d[..., 0] * c + d[..., 1] * s
+    dy = -d[..., 0] * s + d[..., 1] * c
+    dz = d[..., 2]
+    t_near = np.full(d.shape[:2], -np.inf)
+    t_far = np.full(d.shape[:2], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for origin, direction, half in ((ox, dx, l / 2), (oy, dy, w / 2), (oz, dz, h / 2)):
+            t1 = (-half - origin) / direction
+            t2 = (half - origin) / direction
+            inside = np.abs(origin) <= half
+            parallel = direction == 0
+            t1 = np.where(parallel, np.where(inside, -np.inf, np.inf), t1)
+            t2 = np.where(parallel, np.where(inside, np.inf, -np.inf), t2)
+            t_near = np.maximum(t_near, np.minimum(t1, t2))
+            t_far = np.minimum(t_far, np.maximum(t1, t2))
+    hit = (t_near <= t_far) & (t_near > 0)
+    return columns, np.where(hit, t_near, np.inf), hit
+
+
+def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
+    """One scene: points ``[N, 4]`` float32 (x, y, z, reflectance) and its KITTI labels (camera frame)."""
+    rng = np.random.default_rng(seed)
+    street, objects, static = _scene(rng)
+    shape = _DIRECTIONS.shape[:2]
+    # Ground: z = -h + a x + b y  =>  t = -h / (dz - a dx - b dy)
+    denominator = _DIRECTIONS[..., 2] - street.slope[0] * _DIRECTIONS[..., 0] - street.slope[1] * _DIRECTIONS[..., 1]
+    with np.errstate(divide="ignore"):
+        depth = np.where(denominator < 0, -SENSOR_HEIGHT / denominator, np.inf)
+    reflect = np.full(shape, 0.0)
+    reflect[:] = rng.uniform(0.18, 0.32)
+    glass = np.zeros(shape)
+    owner = np.full(shape, -1)
+    would_hit = np.zeros(len(objects))
+    primitives = [(part, -1) for part in static] + [(part, i) for i, o in enumerate(objects) for part in o.parts]
+    object_hits = [np.zeros(shape, bool) for _ in objects]
+    for part, index in primitives:
+        columns, t, hit = _cast_box(part, depth)
+        if t.size == 0:
+            continue
+        if index >= 0:
+            object_hits[index][:, columns] |= hit
+        closer = t < depth[:, columns]
+        depth[:, columns] = np.where(closer, t, depth[:, columns])
+        reflect[:, columns] = np.where(closer, part[7], reflect[:, columns])
+        glass[:, columns] = np.where(closer, part[8], glass[:, columns])
+        owner[:, columns] = np.where(closer, index, owner[:, columns])
+    for i, hits in enumerate(object_hits):
+        would_hit[i] = hits.sum()
+
+    measured = depth + rng.normal(0, 0.02, shape)
+    keep = np.isfinite(depth) & (depth < MAX_RANGE)
+    dropout = 0.04 + 0.25 * np.clip(depth / MAX_RANGE, 0, 1) + 0.6 * glass
+    keep &= rng.random(shape) >= dropout
+    first_hits = np.array([np.sum(keep & (owner == i)) for i in range(len(objects))])
+    xyz = _DIRECTIONS * np.where(keep, measured, 0)[..., None]
+    intensity = np.clip(reflect * (1 - 0.3 * np.clip(depth / 80, 0, 1)) + rng.normal(0, 0.04, shape), 0, 0.99)
+    points = np.concatenate([xyz[keep], intensity[keep][:, None]], axis=1).astype(np.float32)
+    return points, _labels(objects, first_hits, would_hit, rng)
+
+
+def _labels(objects: list[SceneObject], first_hits: np.ndarray, would_hit: np.ndarray,
+            rng: np.random.Generator) -> list[KittiObject]:
+    calib = KITTI_CALIBRATION
+    labels = []
+    if not objects:
+        return labels
+    boxes = np.stack([o.box for o in objects])
+    boxes_2d, truncation = boxes_2d_from_lidar(boxes, calib)
+    camera = lidar_to_camera_boxes(boxes, calib)
+    for i, obj in enumerate(objects):
+        if truncation[i] >= 0.99 or boxes_2d[i, 2] - boxes_2d[i, 0] < 1:
+            continue  # outside the camera's view: KITTI labels only what image 2 sees
+        points = int(first_hits[i])
+        if points == 0:
+            continue
+        if points < 5 and obj.kind in ("Car", "Van"):
+            labels.append(KittiObject("DontCare", -1, -1, -10, boxes_2d[i], np.array([-1.0, -1, -1]),
+                                      np.array([-1000.0, -1000, -1000]), -10))
+            continue
+        visible = points / max(would_hit[i], 1)
+        occluded = 0 if visible >= 0.8 else 1 if visible >= 0.5 else 2 if visible >= 0.2 else 3
+        x, y, z, l, h, w, ry = camera[i]
+        alpha = (ry - math.atan2(x, z) + math.pi) % (2 * math.pi) - math.pi
+        labels.append(KittiObject(obj.kind, float(round(truncation[i], 2)), occluded, alpha, boxes_2d[i],
+                                  np.array([h, w, l]), np.array([x, y, z]), float(ry)))
+    return labels
+
+
+def write_dataset(out: str | Path, frames: int, seed: int, progress: bool = True) -> Path:
+    """Write ``frames`` scenes (seeds ``seed``, ``seed + 1``, ...) as KITTI velodyne/, label_2/, calib/."""
+    out = Path(out)
+    for sub in ("velodyne", "label_2", "calib"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    indices = range(frames)
+    if progress:
+        from tqdm import tqdm
+
+        indices = tqdm(indices, desc="synth", unit="frame")
+    calib_text = KITTI_CALIBRATION.to_text()
+    for i in indices:
+        points, labels = generate_frame(seed + i)
+        name = f"{i:06d}"
+        points.tofile(out / "velodyne" / f"{name}.bin")
+        write_labels(out / "label_2" / f"{name}.txt", labels)
+        (out / "calib" / f"{name}.txt").write_text(calib_text)
+    (out / "SYNTH.txt").write_text(f"tadp synth generator version {SYNTH_VERSION}, seed {seed}, frames {frames}\n")
+    return out

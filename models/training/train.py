@@ -1,0 +1,222 @@
+"""The training loop: ``tadp train --preset NAME --data DIR``."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tadp.runtime.geometry import iou_3d_pairs
+
+from ..box_coder import decode_boxes, encode_boxes
+from ..build import build_model
+from ..detector import Detector
+from ..heads import HeadMaps
+from .dataset import KittiDataset, Sample, augment
+from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
+from .targets import assign_targets, direction_targets
+
+__all__ = ["TrainConfig", "compute_losses", "train", "save_checkpoint", "load_training_state"]
+
+
+@dataclass
+class TrainConfig:
+    """The schedule of the paper by default: Adam, lr 0.003 decayed by 0.4 every 10 epochs, batch 4, 60 epochs."""
+
+    epochs: int = 60
+    batch_size: int = 4
+    lr: float = 0.003
+    lr_decay: float = 0.4
+    lr_decay_every: int = 10
+    grad_clip: float = 10.0
+    seed: int = 0
+    threads: int = 1
+    max_minutes: float | None = None  # stop (and save) when the wall-clock budget is spent
+    val_frames: int = 0  # frames held out from the end of the data for the per-epoch validation AP
+    weights: LossWeights = field(default_factory=LossWeights)
+
+
+def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
+    """``[A * k, H, W]`` -> ``[H * W * A, k]`` (the anchors' order)."""
+    return t.permute(1, 2, 0).reshape(count, k)
+
+
+def compute_losses(model: Detector, maps: HeadMaps, samples: list[Sample], weights: LossWeights) -> dict:
+    """The four loss terms over a batch, each normalised by the number of positive anchors."""
+    anchors = model.anchors
+    anchors_np = anchors.numpy().astype(np.float64)
+    count = anchors.shape[0]
+    num_classes = model.num_classes
+    bins = model.config.post.num_dir_bins
+    first = model.config.anchors[0]
+    terms = {"cls": 0.0, "box": 0.0, "dir": 0.0, "iou": 0.0}
+    positives = 0
+    for b, sample in enumerate(samples):
+        targets = assign_targets(anchors_np, sample.gt_boxes, sample.gt_labels, sample.ignore_boxes,
+                                 first.matched_threshold, first.unmatched_threshold)
+        labels = torch.from_numpy(targets.labels)
+        probs = _per_anchor(maps.cls_probs[b], count, num_classes)
+        one_hot = torch.zeros(count, num_classes)
+        pos = labels >= 0
+        one_hot[pos, labels[pos]] = 1.0
+        terms["cls"] = terms["cls"] + focal_loss(probs, one_hot, (labels != -2).float())
+        index = torch.from_numpy(np.nonzero(targets.positive)[0])
+        positives += len(index)
+        if len(index) == 0:
+            continue
+        gt = torch.from_numpy(sample.gt_boxes[targets.matched[targets.positive]]).float()
+        pos_anchors = anchors[index]
+        pred = _per_anchor(maps.box[b], count, 7)[index]
+        target = encode_boxes(gt, pos_anchors)
+        pred_s, target_s = sine_difference(pred, target)
+        terms["box"] = terms["box"] + smooth_l1(pred_s - target_s).sum()
+        dir_target = torch.from_numpy(direction_targets(gt[:, 6].numpy(), bins, model.config.post.dir_offset))
+        dir_logits = _per_anchor(maps.dir[b], count, bins)[index]
+        terms["dir"] = terms["dir"] + torch.nn.functional.cross_entropy(dir_logits, dir_target, reduction="sum")
+        if maps.iou is not None:
+            decoded = decode_boxes(pred.detach(), pos_anchors).numpy()
+            target_iou = torch.from_numpy(iou_3d_pairs(decoded, gt.numpy())).float()
+            terms["iou"] = terms["iou"] + iou_loss(_per_anchor(maps.iou[b], count, 1)[index, 0], target_iou)
+    norm = max(positives, 1)
+    out = {k: (v / norm if torch.is_tensor(v) else torch.tensor(0.0)) for k, v in terms.items()}
+    out["total"] = (weights.cls * out["cls"] + weights.box * out["box"] + weights.dir * out["dir"]
+                    + weights.iou * out["iou"])
+    out["positives"] = positives
+    return out
+
+
+def save_checkpoint(path: Path, model: Detector, optimizer: torch.optim.Optimizer | None, state: dict) -> None:
+    """Weights as ``<path>`` (safetensors, no pickle); optimizer moments beside it as
+    ``<stem>.optim.safetensors``; the rest (epoch, step, config, schedule) as ``<stem>.json``."""
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path),
+              metadata={"preset": model.config.name, "config": model.config.to_json()})
+    if optimizer is not None:
+        tensors, meta = {}, {}
+        for pid, st in optimizer.state_dict()["state"].items():
+            for key, value in st.items():
+                if torch.is_tensor(value):
+                    tensors[f"{pid}.{key}"] = value.contiguous()
+                else:
+                    meta[f"{pid}.{key}"] = value
+        save_file(tensors, str(path.with_suffix(".optim.safetensors")),
+                  metadata={"scalars": json.dumps(meta), "param_groups": json.dumps(
+                      optimizer.state_dict()["param_groups"])})
+    path.with_suffix(".json").write_text(json.dumps(state, indent=2))
+
+
+def load_training_state(path: Path, model: Detector, optimizer: torch.optim.Optimizer) -> dict:
+    from safetensors.torch import load_file
+
+    from ..build import load_checkpoint
+
+    load_checkpoint(model, path)
+    optim_path = path.with_suffix(".optim.safetensors")
+    if optim_path.exists():
+        from safetensors import safe_open
+
+        tensors = load_file(str(optim_path))
+        with safe_open(str(optim_path), "pt") as f:
+            meta = f.metadata()
+        scalars = json.loads(meta["scalars"])
+        state: dict = {}
+        for key, value in list(tensors.items()) + list(scalars.items()):
+            pid, name = key.split(".", 1)
+            state.setdefault(int(pid), {})[name] = value
+        optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return json.loads(path.with_suffix(".json").read_text())
+
+
+def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, resume: bool = False,
+          progress: bool = True, log=print) -> Path:
+    """Train ``preset`` on the KITTI-format folder ``data``; checkpoints under ``out``. Returns the last one."""
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    out = Path(out)
+    dataset = KittiDataset(data)
+    if config.val_frames:
+        frames = dataset.frames
+        dataset = KittiDataset(data, frames[:-config.val_frames])
+        val = KittiDataset(data, frames[-config.val_frames:])
+    else:
+        val = None
+    model = build_model(preset, seed=config.seed).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
+             "train_frames": len(dataset), "config": asdict(config), "history": []}
+    last = out / "last.safetensors"
+    if resume and last.exists():
+        state = load_training_state(last, model, optimizer)
+        model.train()
+        log(f"resumed from {last} at epoch {state['epoch']}, step {state['step']}")
+    started = time.time() - state["seconds"]
+    iterator_factory = _progress if progress else (lambda it, **_: it)
+    stop = False
+    while state["epoch"] < config.epochs and not stop:
+        epoch = state["epoch"]
+        lr = config.lr * config.lr_decay ** (epoch // config.lr_decay_every)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        order = rng.permutation(len(dataset))
+        batches = [order[i:i + config.batch_size] for i in range(0, len(order), config.batch_size)]
+        bar = iterator_factory(batches, desc=f"epoch {epoch + 1}/{config.epochs}")
+        for batch in bar:
+            samples = [augment(dataset[int(i)], rng) for i in batch]
+            maps = model([torch.from_numpy(s.points) for s in samples])
+            losses = compute_losses(model, maps, samples, config.weights)
+            optimizer.zero_grad()
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            state["step"] += 1
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix({k: f"{float(v.detach()):.3f}" for k, v in losses.items() if k != "positives"},
+                                refresh=False)
+            if state["step"] % 25 == 0:
+                state["history"].append({"step": state["step"], "epoch": epoch, "lr": lr,
+                                         **{k: float(v.detach()) if torch.is_tensor(v) else float(v)
+                                            for k, v in losses.items()}})
+            if config.max_minutes is not None and time.time() - started > config.max_minutes * 60:
+                stop = True
+                break
+        if not stop:
+            state["epoch"] += 1
+        state["seconds"] = time.time() - started
+        if val is not None:
+            state.setdefault("validation", []).append({"epoch": state["epoch"], **validate(model, val)})
+            log(f"epoch {state['epoch']}: validation {state['validation'][-1]}")
+            model.train()
+        save_checkpoint(last, model, optimizer, state)
+    log(f"finished at epoch {state['epoch']}, step {state['step']}, {state['seconds'] / 60:.1f} min -> {last}")
+    return last
+
+
+def _progress(iterable, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(iterable, desc=desc, unit="batch", dynamic_ncols=True)
+
+
+@torch.no_grad()
+def validate(model: Detector, dataset: KittiDataset) -> dict:
+    """Car AP (BEV and 3-D at IoU 0.7, 40-point, Moderate) on held-out frames, with the runtime's NMS."""
+    from tadp.runtime.evaluation import evaluate_frames
+    from tadp.runtime.nms import rotated_nms
+
+    model.eval()
+    predictions = {}
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        boxes, scores, labels = model.predict(torch.from_numpy(sample.points))
+        keep = rotated_nms(boxes.numpy(), scores.numpy(), model.config.post.nms_iou,
+                           model.config.post.max_detections)
+        predictions[sample.frame] = (boxes.numpy()[keep], scores.numpy()[keep], labels.numpy()[keep])
+    return evaluate_frames(dataset.root, predictions, dataset.frames, model.config.class_names)
