@@ -61,20 +61,20 @@ class Voxelizer(nn.Module):
         columns = torch.nonzero(occupied).squeeze(1)
         column_id = torch.zeros(size_x * size_y, dtype=torch.long, device=points.device)
         column_id = column_id.index_put((columns,), torch.arange(columns.shape[0], device=points.device))
-        slot = column_id[column] * size_z + cell[:, 2]  # one slot per (column, z) voxel
+        slot = column_id.index_select(0, column) * size_z + cell[:, 2]  # one slot per (column, z) voxel
 
         order = torch.arange(num_points, device=points.device)
         first = torch.zeros(columns.shape[0] * size_z, dtype=torch.long, device=points.device) + num_points
         first = first.scatter_reduce(0, slot, order, reduce="amin")
         # A point is its voxel's first exactly when it is the minimum of its slot; NonZero then lists the voxels
         # in order of first appearance.
-        first_points = torch.nonzero(first[slot] == order).squeeze(1)[: self.max_voxels]
+        first_points = torch.nonzero(first.index_select(0, slot) == order).squeeze(1)[: self.max_voxels]
         num_voxels = first_points.shape[0]
         dropped = num_voxels  # id of a spare voxel that collects points of voxels past the cap
         voxel_of_slot = torch.zeros_like(first) + dropped
-        voxel_of_slot = voxel_of_slot.index_put((slot[first_points],),
+        voxel_of_slot = voxel_of_slot.index_put((slot.index_select(0, first_points),),
                                                 torch.arange(num_voxels, device=points.device))
-        voxel_of_point = voxel_of_slot[slot]
+        voxel_of_point = voxel_of_slot.index_select(0, slot)
 
         padded = torch.cat([points, points.new_zeros(1, 4)], dim=0)
         sums = points.new_zeros(num_voxels + 1, 4)

@@ -71,8 +71,22 @@ class SparseSequential(SparseModule):
             elif self.training and x.features.shape[0] == 0:
                 continue  # BatchNorm cannot take batch statistics of nothing; spconv skips too
             else:
-                x = x.replace_feature(module(x.features))
+                x = x.replace_feature(_features_forward(module, x.features))
         return x
+
+
+def _features_forward(module: nn.Module, features: torch.Tensor) -> torch.Tensor:
+    """Apply a dense module to sparse features. Eval-mode BatchNorm1d is written as its affine form: the same
+    arithmetic, without the empty-batch check that cannot be traced when the row count depends on the data."""
+    if isinstance(module, nn.BatchNorm1d) and not module.training and module.track_running_stats:
+        scale = torch.rsqrt(module.running_var + module.eps)
+        if module.weight is not None:
+            scale = scale * module.weight
+        shift = -module.running_mean * scale
+        if module.bias is not None:
+            shift = shift + module.bias
+        return features * scale + shift
+    return module(features)
 
 
 class _SparseConv3d(SparseModule):

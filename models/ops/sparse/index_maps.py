@@ -10,7 +10,9 @@ Two constructions carry everything:
 * a **site table** answers "which row holds site (b, z, y, x)?" with two gathers: a dense per-column table over
   the bird's-eye grid (B x H x W cells, a few MB even at 1600 x 1408) gives a compact column id, and a
   ``[columns + 1, D]`` table gives the row. A full-resolution dense table (B x D x H x W, 92M cells for KITTI)
-  would cost ~100 ms of memset alone; the column tables cost a few.
+  would cost ~100 ms of memset alone; the column tables cost a few. Both are padded by the convolution's reach,
+  so a neighbour lookup is ``base + constant offset`` with no bounds checks, and the column gather is done once
+  per (dy, dx), not per tap.
 * **output sites** of a strided or padded convolution are marked in a ``uint8`` occupancy grid at the output
   resolution and read back with NonZero, which yields them unique and sorted by (b, z, y, x).
 
@@ -28,7 +30,7 @@ __all__ = [
     "IndexMap",
     "SiteTable",
     "build_site_table",
-    "lookup_sites",
+    "gather_neighbors",
     "kernel_offsets",
     "submanifold_index_map",
     "conv_index_map",
@@ -107,19 +109,19 @@ class IndexMap:
 
 @dataclass
 class SiteTable:
-    """Row lookup for a set of unique sites (see the module docstring).
+    """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * H * W], int64): compact column id of each bird's-eye cell; the id of an extra,
-            empty column for unoccupied cells.
-        row_of_column_z (Tensor[(C + 1) * D], int64): row of site (column, z); ``N`` where there is none.
-        spatial_shape (list[int]): ``(D, H, W)``; batch_size (int).
+        column_of_cell (Tensor[B * Hp * Wp], int64): compact column id of each cell of the padded bird's-eye
+            grid; the id of an extra, empty column for unoccupied and margin cells.
+        row_of_column_z (Tensor[(C + 1) * Dp], int64): row of site (column, padded z); ``N`` where none.
+        low (tuple): margin below each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
     """
 
     column_of_cell: torch.Tensor
     row_of_column_z: torch.Tensor
-    empty_column: torch.Tensor
-    spatial_shape: list[int]
+    low: Triple
+    padded: Triple
     batch_size: int
 
 
@@ -130,37 +132,51 @@ def kernel_offsets(kernel_size: Triple) -> torch.Tensor:
     return torch.stack(grid, dim=-1).reshape(-1, 3)
 
 
-def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size: int) -> SiteTable:
-    """The lookup table of the sites ``indices [N, 4]`` (int32, unique) in a ``(D, H, W)`` grid."""
-    depth, height, width = spatial_shape
+def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
+                     low: Triple = (0, 0, 0), high: Triple = (0, 0, 0)) -> SiteTable:
+    """The lookup table of the sites ``indices [N, 4]`` (int32, unique) in a ``(D, H, W)`` grid, padded by
+    ``low`` / ``high`` cells per axis (z, y, x)."""
+    padded = tuple(n + lo + hi for n, lo, hi in zip(spatial_shape, low, high))
+    depth, height, width = padded
     idx = indices.long()
     num_sites = idx.shape[0]
-    cell = (idx[:, 0] * height + idx[:, 2]) * width + idx[:, 3]
+    cell = (idx[:, 0] * height + idx[:, 2] + low[1]) * width + idx[:, 3] + low[2]
     num_cells = batch_size * height * width
     occupied = torch.zeros(num_cells, dtype=torch.uint8, device=idx.device)
     occupied = occupied.index_put((cell,), torch.ones_like(cell, dtype=torch.uint8))
     columns = torch.nonzero(occupied).squeeze(1)  # occupied cells, sorted
     num_columns = columns.shape[0]
-    empty_column = torch.zeros((), dtype=torch.long, device=idx.device) + num_columns
-    column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device) + empty_column
+    column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device) + num_columns
     column_of_cell = column_of_cell.index_put((columns,), torch.arange(num_columns, device=idx.device))
-    slot = column_of_cell[cell] * depth + idx[:, 1]
+    slot = column_of_cell.index_select(0, cell) * depth + idx[:, 1] + low[0]
     row_of_column_z = torch.zeros((num_columns + 1) * depth, dtype=torch.long, device=idx.device) + num_sites
     row_of_column_z = row_of_column_z.index_put((slot,), torch.arange(num_sites, device=idx.device))
-    return SiteTable(column_of_cell, row_of_column_z, empty_column, list(spatial_shape), batch_size)
+    return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size)
 
 
-def lookup_sites(table: SiteTable, batch: torch.Tensor, zyx: torch.Tensor) -> torch.Tensor:
-    """Rows of the sites ``(batch [...], zyx [..., 3])``; ``N`` for sites that are absent or outside the grid."""
-    depth, height, width = table.spatial_shape
-    upper = torch.tensor([depth, height, width], device=zyx.device)
-    inside = ((zyx >= 0) & (zyx < upper)).all(dim=-1).long()
-    # Clamp first so every index below is in range; sites outside are then sent to the empty column.
-    zyx = torch.minimum(torch.clamp(zyx, min=0), upper - 1)
-    cell = (batch * height + zyx[..., 1]) * width + zyx[..., 2]
-    column = table.column_of_cell[cell]
-    column = column * inside + table.empty_column * (1 - inside)
-    return table.row_of_column_z[column * depth + zyx[..., 0]]
+def gather_neighbors(table: SiteTable, sites: torch.Tensor, base_shift: Triple, taps: tuple) -> torch.Tensor:
+    """Rows ``[M, K]`` of the sites at ``sites[:, 1:] + base_shift + (tz, ty, tx)`` for every tap combination
+    (z-outer, x-inner); ``N`` where absent. The table's margins must cover every offset.
+
+    Separable: the column lookup depends on (ty, tx) only and is one gather of ``base cell + constant``; the z
+    offset is added to the column's row slot last."""
+    tz, ty, tx = (torch.tensor(t, dtype=torch.long, device=sites.device) for t in taps)
+    depth, height, width = table.padded
+    s = sites.long()
+    y0 = s[:, 2] + (base_shift[1] + table.low[1])
+    x0 = s[:, 3] + (base_shift[2] + table.low[2])
+    cell0 = (s[:, 0] * height + y0) * width + x0  # [M]
+    yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
+    num = s.shape[0]
+    columns = table.column_of_cell.index_select(0, (cell0[:, None] + yx_offsets).reshape(-1))
+    z0 = s[:, 1] + (base_shift[0] + table.low[0])
+    plane = len(taps[1]) * len(taps[2])
+    slots = (columns.reshape(num, 1, plane) * depth + z0[:, None, None]) + tz[None, :, None]  # [M, kz, ky * kx]
+    return table.row_of_column_z.index_select(0, slots.reshape(-1)).reshape(num, len(taps[0]) * plane)
+
+
+def _taps(geometry: ConvGeometry) -> tuple:
+    return tuple(tuple(k * d for k in range(size)) for size, d in zip(geometry.kernel_size, geometry.dilation))
 
 
 def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
@@ -168,12 +184,9 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
     """Submanifold map: outputs are the input sites; tap ``k`` reads the site at ``(k - ks // 2) * dilation``."""
     if any(k % 2 == 0 for k in geometry.kernel_size):
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {geometry.kernel_size}")
-    idx = indices.long()
-    dilation = torch.tensor(geometry.dilation)
-    centre = torch.tensor([k // 2 for k in geometry.kernel_size])
-    shift = (kernel_offsets(geometry.kernel_size) - centre) * dilation  # [K, 3]
-    table = build_site_table(indices, spatial_shape, batch_size)
-    neighbors = lookup_sites(table, idx[:, None, 0], idx[:, None, 1:] + shift.to(idx.device))
+    reach = tuple((k // 2) * d for k, d in zip(geometry.kernel_size, geometry.dilation))
+    table = build_site_table(indices, spatial_shape, batch_size, reach, reach)
+    neighbors = gather_neighbors(table, indices, tuple(-r for r in reach), _taps(geometry))
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
 
@@ -194,36 +207,41 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     """Map of a regular (strided, padded) sparse convolution.
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
-    are every ``o`` with at least one active input in its window, exactly spconv's set.
+    are every ``o`` with at least one active input in its window, exactly spconv's set. Candidates are
+    computed per axis (``[N, k]`` each) and combined into flat keys only at the end.
     """
     idx = indices.long()
     out_shape = geometry.output_shape(spatial_shape)
-    stride = torch.tensor(geometry.stride, device=idx.device)
-    padding = torch.tensor(geometry.padding, device=idx.device)
-    dilation = torch.tensor(geometry.dilation, device=idx.device)
-    out_upper = torch.tensor(out_shape, device=idx.device)
-    taps = kernel_offsets(geometry.kernel_size).to(idx.device) * dilation  # [K, 3]
-
-    # Candidate outputs of every (input, tap) pair: o = (i + p - k d) / s when that divides evenly.
-    numerator = idx[:, None, 1:] + padding - taps  # [N, K, 3]
-    valid = (numerator >= 0).all(dim=-1)
-    numerator = torch.clamp(numerator, min=0)
-    quotient = numerator // stride
-    valid = valid & (numerator == quotient * stride).all(dim=-1) & (quotient < out_upper).all(dim=-1)
+    taps = _taps(geometry)
+    per_axis_key, per_axis_valid = [], []
+    for axis in range(3):
+        t = torch.tensor(taps[axis], dtype=torch.long, device=idx.device)
+        numerator = idx[:, axis + 1, None] + geometry.padding[axis] - t[None, :]  # [N, k]
+        clamped = torch.clamp(numerator, min=0)
+        quotient = clamped // geometry.stride[axis]
+        valid = (numerator >= 0) & (quotient * geometry.stride[axis] == clamped) & (quotient < out_shape[axis])
+        per_axis_key.append(quotient)
+        per_axis_valid.append(valid)
     out_depth, out_height, out_width = out_shape
-    key = ((idx[:, None, 0] * out_depth + quotient[..., 0]) * out_height + quotient[..., 1]) * out_width \
-        + quotient[..., 2]
+    (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
+    key = ((idx[:, 0, None] * out_depth + qz) * (out_height * out_width))[:, :, None, None] \
+        + (qy * out_width)[:, None, :, None] + qx[:, None, None, :]
+    valid = (vz[:, :, None, None] & vy[:, None, :, None] & vx[:, None, None, :]).long()
     num_cells = batch_size * out_depth * out_height * out_width
-    valid = valid.long()
     key = (key * valid + num_cells * (1 - valid)).reshape(-1)  # invalid pairs land in one spare cell
     occupied = torch.zeros(num_cells + 1, dtype=torch.uint8, device=idx.device)
     occupied = occupied.index_put((key,), torch.ones_like(key, dtype=torch.uint8))
     out_keys = torch.nonzero(occupied[:num_cells]).squeeze(1)
     out_indices = _decompose(out_keys, batch_size, out_shape)
 
-    out = out_indices.long()
-    table = build_site_table(indices, spatial_shape, batch_size)
-    neighbors = lookup_sites(table, out[:, None, 0], out[:, None, 1:] * stride - padding + taps)
+    # Input positions o * s - p + k d range over [-p, (out - 1) s - p + (k - 1) d]: pad the table to cover them.
+    low = tuple(geometry.padding)
+    high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
+                 zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
+    table = build_site_table(indices, spatial_shape, batch_size, low, high)
+    base = out_indices.long() * torch.tensor([1, *geometry.stride], device=idx.device)
+    base = torch.cat([base[:, :1], base[:, 1:]], dim=1)
+    neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False)
 
 

@@ -1,0 +1,185 @@
+"""torch -> one standard-operator ONNX file (dynamo exporter, opset 18), simplified, checked, self-describing."""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+import tadp
+from tadp.models import Detector
+from tadp.runtime.contract import OUTPUTS, STAGE_OUTPUTS
+
+from .adapters import PredictAdapter, StagesAdapter
+
+__all__ = ["ExportReport", "ExportError", "export_onnx", "file_sha256", "STANDARD_DOMAINS", "OPSET"]
+
+OPSET = 18
+STANDARD_DOMAINS = {"", "ai.onnx"}
+
+
+class ExportError(RuntimeError):
+    """The exported graph is not what we ship: a non-standard operator, a failed check."""
+
+
+@dataclass
+class ExportReport:
+    path: Path
+    seconds: float
+    size_bytes: int
+    operators: dict[str, int]
+    simplifier: str
+    metadata: dict[str, str] = field(default_factory=dict)
+
+    def summary(self) -> str:
+        ops = ", ".join(f"{k} {v}" for k, v in sorted(self.operators.items(), key=lambda kv: (-kv[1], kv[0])))
+        return (f"wrote {self.path} ({self.size_bytes / 1e6:.2f} MB) in {self.seconds:.1f} s; simplified by "
+                f"{self.simplifier}; {sum(self.operators.values())} nodes, {len(self.operators)} operator "
+                f"types, all in the standard ONNX domain (opset {OPSET}):\n  {ops}")
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _translation_table() -> dict:
+    """Integer ``//`` in the graph only ever sees non-negative operands (the index maps keep them so), where
+    ONNX's truncating integer Div is exact; the exporter's generic lowering adds a slow Mod and a sign fix."""
+    from onnxscript import opset18 as op
+
+    def floor_divide_non_negative(a, b):
+        return op.Div(a, b)
+
+    return {torch.ops.aten.floor_divide.default: floor_divide_non_negative}
+
+
+def _simplify(model: onnx.ModelProto) -> tuple[onnx.ModelProto, str]:
+    try:
+        import onnxsim
+
+        # Large zero-filled lookup grids stay as ops (ConstantOfShape) instead of bloating the file.
+        simplified, ok = onnxsim.simplify(model, tensor_size_threshold="64KB")
+        if ok:
+            return simplified, f"onnxsim {onnxsim.__version__}"
+        reason = "its check failed"
+    except Exception as error:  # onnxsim fails on some dynamic graphs; onnxslim is the fallback
+        reason = f"{type(error).__name__}: {error}"
+    import onnxslim
+
+    print(f"onnxsim could not simplify the graph ({reason}); using onnxslim")
+    return onnxslim.slim(model), f"onnxslim {onnxslim.__version__} (onnxsim failed: {reason})"
+
+
+def _uniform_initializers_to_ops(model: onnx.ModelProto, min_elements: int = 4096) -> int:
+    """Replace large initializers holding one repeated value (the exporter folds ``torch.zeros(n)`` lookup grids
+    into the file) by ``ConstantOfShape`` nodes. Returns how many were replaced."""
+    from onnx import helper, numpy_helper
+
+    keep, nodes = [], []
+    for init in model.graph.initializer:
+        if int(np.prod(init.dims)) >= min_elements:
+            values = numpy_helper.to_array(init)
+            if values.size and np.all(values == values.flat[0]):
+                shape_name = f"{init.name}__shape"
+                nodes.append(helper.make_node("Constant", [], [shape_name], value=numpy_helper.from_array(
+                    np.array(values.shape, dtype=np.int64), shape_name)))
+                nodes.append(helper.make_node("ConstantOfShape", [shape_name], [init.name],
+                                              value=numpy_helper.from_array(values.flat[:1].copy(), "value")))
+                continue
+        keep.append(init)
+    if nodes:
+        del model.graph.initializer[:]
+        model.graph.initializer.extend(keep)
+        existing = list(model.graph.node)
+        del model.graph.node[:]
+        model.graph.node.extend(nodes + existing)
+    return len(nodes) // 2
+
+
+def _metadata(model: Detector, checkpoint: str | Path | None, seed: int) -> dict[str, str]:
+    import onnxruntime
+    import onnxsim
+
+    config = model.config
+    post = config.post
+    if checkpoint is not None:
+        weights = f"trained checkpoint {Path(checkpoint).name}"
+        sha = file_sha256(checkpoint)
+    else:
+        weights = f"fixed-seed initialisation (seed {seed}); NOT TRAINED"
+        sha = ""
+    return {
+        "tadp.preset": config.name,
+        "tadp.config": config.to_json(),
+        "tadp.class_names": json.dumps(list(config.class_names)),
+        "tadp.point_range": json.dumps(list(config.voxel.point_range)),
+        "tadp.voxel_size": json.dumps(list(config.voxel.voxel_size)),
+        "tadp.anchors": json.dumps([a.__dict__ for a in config.anchors]),
+        "tadp.nms": json.dumps({"iou": post.nms_iou, "max_detections": post.max_detections,
+                                "score_threshold": post.score_threshold, "pre_nms_top_k": post.pre_nms_top_k}),
+        "tadp.weights": weights,
+        "tadp.checkpoint_sha256": sha,
+        "tadp.versions": json.dumps({"tadp": tadp.__version__, "torch": torch.__version__,
+                                     "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+                                     "onnxsim": onnxsim.__version__, "opset": OPSET}),
+        "tadp.contract": json.dumps({"inputs": {"points": ["num_points", 4]},
+                                     "outputs": {o.name: list(o.dims) for o in OUTPUTS}}),
+    }
+
+
+def export_onnx(model: Detector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
+                checkpoint: str | Path | None = None, seed: int = 0, stages: bool = False,
+                simplify: bool = True) -> ExportReport:
+    """Export ``model`` to ``path``.
+
+    ``example_points [N, 4]`` only drive the trace: the number of points is a dynamic axis (0 included), and
+    every size downstream of it (voxels, sites, detections) is data-dependent in the graph. With ``stages``,
+    the graph also outputs every intermediate stage (for :mod:`tadp.export.parity`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    model = model.eval()
+    adapter = StagesAdapter(model) if stages else PredictAdapter(model)
+    output_names = [o.name for o in OUTPUTS] + (list(STAGE_OUTPUTS) if stages else [])
+    points = torch.as_tensor(np.asarray(example_points, dtype=np.float32))
+    with torch.no_grad():
+        program = torch.onnx.export(
+            adapter, (points,), dynamo=True, opset_version=OPSET, input_names=["points"],
+            output_names=output_names, dynamic_shapes=({0: torch.export.Dim("num_points", min=0)},),
+            custom_translation_table=_translation_table(), verbose=False)
+    onnx_model = program.model_proto
+    simplifier = "none"
+    if simplify:
+        onnx_model, simplifier = _simplify(onnx_model)
+    _uniform_initializers_to_ops(onnx_model)
+    # Name the dynamic output axes as the contract does (the exporter's are generated).
+    for output in onnx_model.graph.output[:len(OUTPUTS)]:
+        output.type.tensor_type.shape.dim[0].dim_param = "num_detections"
+    onnx_model.graph.input[0].type.tensor_type.shape.dim[0].dim_param = "num_points"
+    domains = {node.domain for node in onnx_model.graph.node}
+    if not domains <= STANDARD_DOMAINS:
+        raise ExportError(f"non-standard operator domains in the graph: {sorted(domains - STANDARD_DOMAINS)}")
+    del onnx_model.metadata_props[:]
+    metadata = _metadata(model, checkpoint, seed)
+    for key, value in metadata.items():
+        onnx_model.metadata_props.add(key=key, value=value)
+    onnx_model.producer_name = "tadp"
+    onnx_model.producer_version = tadp.__version__
+    onnx.save(onnx_model, str(path))
+    try:
+        onnx.checker.check_model(str(path), full_check=True)
+    except onnx.checker.ValidationError as error:
+        raise ExportError(f"onnx.checker rejected {path}: {error}") from error
+    operators = dict(collections.Counter(node.op_type for node in onnx_model.graph.node))
+    return ExportReport(path, time.perf_counter() - start, path.stat().st_size, operators, simplifier, metadata)
