@@ -8,7 +8,10 @@ STAMP := $(VENV)/.installed
 TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
 export TADP_KITTI_DIR
 
-.PHONY: setup test
+.PHONY: setup test export parity
+
+PRESET ?= tadp_lite_kitti_car
+ONNX := artifacts/$(PRESET).onnx
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,3 +25,12 @@ setup: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+$(ONNX): $(STAMP)
+	$(BIN)/tadp export --preset $(PRESET) --out $(ONNX)
+
+export: $(STAMP)
+	$(BIN)/tadp export --preset $(PRESET) --out $(ONNX)
+
+parity: $(ONNX)
+	$(BIN)/tadp parity --onnx $(ONNX) --report artifacts/parity-$(PRESET).json

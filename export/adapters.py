@@ -25,7 +25,9 @@ class PredictAdapter(nn.Module):
 
 class StagesAdapter(nn.Module):
     """The production outputs followed by every stage's tensor (``runtime.contract.STAGE_OUTPUTS``), so the
-    parity check can localise a difference. Models without an IoU branch output an empty ``iou_maps``."""
+    parity check can localise a difference: up to the head maps, then the box, score and label of every anchor
+    (no selection, so near-equal scores cannot reorder anything). Models without an IoU branch output an empty
+    ``iou_maps``."""
 
     def __init__(self, model: Detector):
         super().__init__()
@@ -39,6 +41,7 @@ class StagesAdapter(nn.Module):
         neck, geometric = model.neck(bev)
         maps = model.head(neck, geometric)
         detections = model.decode(maps)
+        every = model.decode_all(maps)
         iou = maps.iou if maps.iou is not None else maps.cls_probs.new_zeros(0)
         return (detections.boxes, detections.scores, detections.labels, features, coords, bev, neck,
-                maps.cls_probs, maps.box, maps.dir, iou)
+                maps.cls_probs, maps.box, maps.dir, iou, every.boxes, every.scores, every.labels)

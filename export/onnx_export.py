@@ -130,6 +130,7 @@ def _metadata(model: Detector, checkpoint: str | Path | None, seed: int) -> dict
                                 "score_threshold": post.score_threshold, "pre_nms_top_k": post.pre_nms_top_k}),
         "tadp.weights": weights,
         "tadp.checkpoint_sha256": sha,
+        "tadp.seed": str(seed),
         "tadp.versions": json.dumps({"tadp": tadp.__version__, "torch": torch.__version__,
                                      "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
                                      "onnxsim": onnxsim.__version__, "opset": OPSET}),

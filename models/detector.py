@@ -37,7 +37,8 @@ class Detector(nn.Module):
 
     ``forward(clouds)`` is the training forward and returns the raw :class:`HeadMaps`; ``predict(points)`` is the
     inference contract the ONNX graph has. The stages are separate methods so an exporter or a parity check can
-    expose each one: :meth:`voxelize`, :meth:`bev_map`, :meth:`neck`, :meth:`head`, :meth:`decode`.
+    expose each one: :meth:`voxelize`, :meth:`bev_map`, :meth:`neck`, :meth:`head`, :meth:`decode_all`,
+    :meth:`decode`.
     """
 
     def __init__(self, config: DetectorConfig, voxelizer: Voxelizer, backbone_3d: VoxelBackBone8x,
@@ -87,8 +88,8 @@ class Detector(nn.Module):
         indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
         return self.head(*self.neck(self.bev_map(features, indices, 1)))
 
-    def decode(self, maps: HeadMaps) -> Detections:
-        """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first.
+    def decode_all(self, maps: HeadMaps) -> Detections:
+        """Head maps of batch 1 -> a box, final score and label for every anchor, in anchor order.
 
         The final score is the best class probability, IoU-rectified (CIA-SSD) when the head predicts IoU."""
         post = self.config.post
@@ -97,20 +98,24 @@ class Detector(nn.Module):
         def per_anchor(t: torch.Tensor, k: int) -> torch.Tensor:  # [1, A * k, H, W] -> [H * W * A, k]
             return t[0].permute(1, 2, 0).reshape(num_anchors, k)
 
-        probs = per_anchor(maps.cls_probs, self.num_classes)
-        scores, labels = probs.max(dim=1)
+        scores, labels = per_anchor(maps.cls_probs, self.num_classes).max(dim=1)
         if maps.iou is not None:
             quality = torch.clamp((per_anchor(maps.iou, 1)[:, 0] + 1) * 0.5, 0.0, 1.0)
             scores = scores * quality ** post.iou_power
-        top_scores, top = torch.topk(scores, min(post.pre_nms_top_k, num_anchors))
-        keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
-        top_scores, top = top_scores.index_select(0, keep), top.index_select(0, keep)
-        anchors = self.anchors.index_select(0, top)
-        boxes = decode_boxes(per_anchor(maps.box, 7).index_select(0, top), anchors)
-        direction = per_anchor(maps.dir, post.num_dir_bins).index_select(0, top).argmax(dim=1)
+        boxes = decode_boxes(per_anchor(maps.box, 7), self.anchors)
+        direction = per_anchor(maps.dir, post.num_dir_bins).argmax(dim=1)
         yaw = apply_direction(boxes[:, 6], direction, post.num_dir_bins, post.dir_offset, post.dir_limit_offset)
-        boxes = torch.cat([boxes[:, :6], yaw[:, None]], dim=1)
-        return Detections(boxes, top_scores, labels.index_select(0, top))
+        return Detections(torch.cat([boxes[:, :6], yaw[:, None]], dim=1), scores, labels)
+
+    def decode(self, maps: HeadMaps) -> Detections:
+        """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first."""
+        post = self.config.post
+        every = self.decode_all(maps)
+        top_scores, top = torch.topk(every.scores, min(post.pre_nms_top_k, every.scores.shape[0]))
+        keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
+        top = top.index_select(0, keep)
+        return Detections(every.boxes.index_select(0, top), top_scores.index_select(0, keep),
+                          every.labels.index_select(0, top))
 
     def predict(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (Tensor[N, 4]: x, y, z, reflectance) -> boxes [M, 7], scores [M], labels [M].

@@ -27,7 +27,7 @@ OUTPUTS = (
 )
 # Extra outputs of the stage-by-stage debug export, in order, after the three above.
 STAGE_OUTPUTS = ("voxel_features", "voxel_coords", "bev_map", "neck_features", "cls_probs", "box_maps", "dir_maps",
-                 "iou_maps")
+                 "iou_maps", "anchor_boxes", "anchor_scores", "anchor_labels")
 
 
 class ContractError(ValueError):

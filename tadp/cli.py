@@ -68,6 +68,100 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_PRESET = "tadp_lite_kitti_car"
+CHECKPOINTS = "checkpoints"
+
+
+def _default_checkpoint(preset: str) -> str | None:
+    from pathlib import Path
+
+    path = Path(CHECKPOINTS) / f"{preset}.safetensors"
+    return str(path) if path.exists() else None
+
+
+def _kitti_frames() -> list[str]:
+    import os
+    from pathlib import Path
+
+    for root in (os.environ.get("TADP_KITTI_DIR"), "../shared/data/kitti"):
+        if root and (Path(root) / "velodyne").is_dir():
+            return sorted(str(p) for p in (Path(root) / "velodyne").glob("*.bin"))
+    return []
+
+
+def _export(args: argparse.Namespace) -> int:
+    from tadp.export.onnx_export import export_onnx
+    from tadp.models import build_model
+    from tadp.models.training.synth import KITTI_CALIBRATION, generate_frame
+    from tadp.runtime.kitti import fov_mask
+
+    checkpoint = args.checkpoint if args.checkpoint != "none" else None
+    if args.checkpoint is None:
+        checkpoint = _default_checkpoint(args.preset)
+    if checkpoint is None:
+        print(f"note: no checkpoint for {args.preset}: exporting a fixed-seed initialisation (NOT TRAINED); "
+              f"the file's metadata says so")
+    model = build_model(args.preset, checkpoint)
+    # The trace input only has to exercise the graph; its size is a dynamic axis. A synthetic frame keeps
+    # `make export` independent of the KITTI data.
+    points, _ = generate_frame(0)
+    points = points[fov_mask(points, KITTI_CALIBRATION)]
+    out = args.out or f"artifacts/{args.preset}.onnx"
+    report = export_onnx(model, out, points, checkpoint=checkpoint)
+    print(report.summary())
+    print(f"weights: {report.metadata['tadp.weights']}")
+    return 0
+
+
+def _parity(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    import numpy as np
+    import onnxruntime as ort
+
+    from tadp.export.parity import robustness_clouds, run_parity
+    from tadp.runtime.kitti import read_points
+    from tadp.runtime.metadata import ModelMetadata
+
+    frames = args.frames or _kitti_frames()
+    if not frames:
+        raise SystemExit("tadp parity: no frames: pass --frames FILE.bin ... or set TADP_KITTI_DIR")
+    clouds = {Path(f).stem: read_points(f) for f in frames}
+    if not args.no_robustness:
+        clouds |= robustness_clouds(next(iter(clouds.values())), np.random.default_rng(0))
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        meta = ModelMetadata.from_props(ort.InferenceSession(
+            args.onnx, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map)
+        checkpoint = _default_checkpoint(meta.preset) if meta.checkpoint_sha256 else None
+    report = run_parity(args.onnx, clouds, checkpoint=checkpoint, tolerance=args.tolerance, threads=args.threads)
+    print(report.summary())
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(report.to_json())
+    return 0 if report.ok else 1
+
+
+def _detect(args: argparse.Namespace) -> int:
+    from tadp.runtime.cli_detect import main
+
+    return main(args)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.runtime.evaluation import evaluate_folders, format_table
+
+    results = evaluate_folders(args.gt, args.pred, tuple(args.classes.split(",")))
+    print(format_table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
@@ -86,6 +180,48 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--frame", default=None, help="KITTI .bin (default: 000008 under $TADP_KITTI_DIR)")
     info.add_argument("--threads", type=int, default=2)
     info.set_defaults(run=_info)
+
+    export = commands.add_parser("export", help="write the standard-operator ONNX file of a preset")
+    export.add_argument("--preset", default=DEFAULT_PRESET)
+    export.add_argument("--checkpoint", default=None,
+                        help=f"weights (default: {CHECKPOINTS}/<preset>.safetensors if present; 'none' for the "
+                             f"fixed-seed initialisation)")
+    export.add_argument("--out", default=None, help="default: artifacts/<preset>.onnx")
+    export.set_defaults(run=_export)
+
+    parity = commands.add_parser("parity", help="prove the ONNX file computes what the PyTorch model computes")
+    parity.add_argument("--onnx", default=f"artifacts/{DEFAULT_PRESET}.onnx")
+    parity.add_argument("--checkpoint", default=None, help="the checkpoint the file was exported from")
+    parity.add_argument("--frames", nargs="*", default=None, help="KITTI .bin files (default: $TADP_KITTI_DIR)")
+    parity.add_argument("--no-robustness", action="store_true", help="skip the empty / NaN / over-cap clouds")
+    parity.add_argument("--tolerance", type=float, default=1e-4)
+    parity.add_argument("--threads", type=int, default=2)
+    parity.add_argument("--report", default=None, help="write the JSON report here")
+    parity.set_defaults(run=_parity)
+
+    detect = commands.add_parser("detect", help="detect cars in point clouds (.bin, .npy, .pcd, .ply)")
+    detect.add_argument("files", nargs="+")
+    detect.add_argument("--onnx", default=f"artifacts/{DEFAULT_PRESET}.onnx")
+    detect.add_argument("--backend", choices=["onnx", "torch"], default="onnx")
+    detect.add_argument("--preset", default=DEFAULT_PRESET, help="torch backend: the preset")
+    detect.add_argument("--checkpoint", default=None, help="torch backend: weights")
+    detect.add_argument("--threads", type=int, default=None)
+    detect.add_argument("--score-threshold", type=float, default=None)
+    detect.add_argument("--nms-iou", type=float, default=None)
+    detect.add_argument("--max-detections", type=int, default=None)
+    detect.add_argument("--point-dim", type=int, default=4, help=".bin files: float32 values per point")
+    detect.add_argument("--json", default=None, help="write the results here (default: stdout)")
+    detect.add_argument("--kitti-labels", default=None, help="write KITTI label files here (needs --calib)")
+    detect.add_argument("--calib", default=None, help="a KITTI calib file, or a folder of them named as the inputs")
+    detect.add_argument("--png", default=None, help="draw a bird's-eye picture of each cloud here")
+    detect.set_defaults(run=_detect)
+
+    evaluate = commands.add_parser("eval", help="KITTI AP11 / AP40 (bbox, bev, 3d, aos) of prediction label files")
+    evaluate.add_argument("--gt", required=True, help="folder with label_2/ (or the label files themselves)")
+    evaluate.add_argument("--pred", required=True, help="folder of KITTI label files with scores")
+    evaluate.add_argument("--classes", default="Car")
+    evaluate.add_argument("--json", default=None)
+    evaluate.set_defaults(run=_eval)
 
     synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
     synth.add_argument("--out", required=True)

@@ -1,0 +1,210 @@
+"""Parity: the ONNX file computes what the PyTorch model computes.
+
+1. The contract first (names, element types, dynamic axes), with typed errors (``ContractError``).
+2. Stage by stage, through a debug export of the same weights that also outputs every intermediate tensor
+   (voxels and their coordinates, BEV map, neck features, head maps, and the decoded box, score and label of
+   every anchor, before any selection): integer tensors must be identical, float tensors within ``tolerance``
+   (max abs, or max abs relative to the tensor's peak where values are large).
+3. The production file's own outputs against ``Detector.predict``, before and after NMS, matched one to one:
+   BEV IoU >= 0.999, |score difference| <= 1e-4, same label.
+
+Clouds: the real KITTI frames (export with one, validate on all) and clouds of other sizes and shapes: empty,
+one point, all out of range, duplicated points, NaN and Inf values, more non-empty voxels than the cap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from tadp.models import Detector, build_model
+from tadp.models.config import DetectorConfig
+from tadp.runtime.contract import OUTPUTS, STAGE_OUTPUTS, check_contract
+from tadp.runtime.geometry import bev_iou
+from tadp.runtime.metadata import ModelMetadata
+from tadp.runtime.nms import rotated_nms
+
+from .adapters import StagesAdapter
+from .onnx_export import export_onnx, file_sha256
+
+__all__ = ["StageResult", "CloudResult", "ParityReport", "robustness_clouds", "run_parity", "model_for_onnx"]
+
+INTEGER_STAGES = {"voxel_coords", "anchor_labels"}
+
+
+@dataclass
+class StageResult:
+    name: str
+    ok: bool
+    shape: tuple
+    max_abs: float = 0.0
+    max_rel: float = 0.0
+    note: str = ""
+
+
+@dataclass
+class CloudResult:
+    name: str
+    num_points: int
+    stages: list[StageResult] = field(default_factory=list)
+    boxes_torch: int = 0
+    boxes_onnx: int = 0
+    min_box_iou: float = 1.0
+    max_score_diff: float = 0.0
+    ok: bool = True
+
+
+@dataclass
+class ParityReport:
+    onnx: str
+    preset: str
+    tolerance: float
+    clouds: list[CloudResult]
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.clouds)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self) | {"ok": self.ok}, indent=2)
+
+    def summary(self) -> str:
+        lines = [f"parity of {self.onnx} ({self.preset}) against PyTorch eager, tolerance {self.tolerance:g}:"]
+        worst: dict[str, StageResult] = {}
+        for cloud in self.clouds:
+            for stage in cloud.stages:
+                if stage.name not in worst or stage.max_abs > worst[stage.name].max_abs or not stage.ok:
+                    worst[stage.name] = stage
+            lines.append(f"  {'ok  ' if cloud.ok else 'FAIL'} {cloud.name:<28} {cloud.num_points:>7} points  "
+                         f"boxes after NMS torch {cloud.boxes_torch:>3} / onnx {cloud.boxes_onnx:>3}  "
+                         f"min IoU {cloud.min_box_iou:.6f}  max |score diff| {cloud.max_score_diff:.2e}"
+                         + "".join(f"\n       {s.name}: {s.note}" for s in cloud.stages if not s.ok))
+        def describe(name: str, s: StageResult) -> str:
+            if not s.ok:
+                return f"{name} FAILED"
+            if name in INTEGER_STAGES:
+                return f"{name} identical"
+            if name.startswith("boxes"):
+                return f"{name} matched"
+            return f"{name} abs {s.max_abs:.1e} rel {s.max_rel:.1e}"
+
+        lines.append("  worst per stage over all clouds: " + ", ".join(describe(n, s) for n, s in worst.items()))
+        lines.append("PARITY OK" if self.ok else "PARITY FAILED")
+        return "\n".join(lines)
+
+
+def robustness_clouds(frame: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Clouds that stress the graph, built from one real frame."""
+    inside = frame[(frame[:, 0] > 1) & (frame[:, 0] < 60) & (np.abs(frame[:, 1]) < 30)]
+    with_bad = inside[:5000].copy()
+    with_bad[::7, 0] = np.nan
+    with_bad[1::7, 1] = np.inf
+    with_bad[2::7, 3] = -np.inf
+    spread = inside.copy()
+    spread[:, :2] += rng.uniform(-0.5, 0.5, (len(spread), 2)).astype(np.float32)
+    return {
+        "empty": np.zeros((0, 4), np.float32),
+        "one point": np.array([[10.0, 1.0, -1.0, 0.5]], np.float32),
+        "all out of range": np.array([[-10.0, 0, 0, 0.1], [100, 0, 0, 0.2], [10, 50, 0, 0.3], [10, 0, 5, 0.4]],
+                                     np.float32),
+        "duplicated points": np.concatenate([inside[:3000], inside[:3000]]),
+        "NaN and Inf values": with_bad,
+        "subsampled 2000": inside[rng.choice(len(inside), min(2000, len(inside)), replace=False)],
+        "over the voxel cap": np.concatenate([frame, spread]),
+    }
+
+
+def model_for_onnx(meta: ModelMetadata, checkpoint: str | Path | None) -> Detector:
+    """The PyTorch model the file was exported from: its config, and the checkpoint whose sha256 it records."""
+    config = DetectorConfig.from_dict(meta.config)
+    if meta.checkpoint_sha256:
+        if checkpoint is None:
+            raise ValueError(f"the file was exported from a checkpoint (sha256 {meta.checkpoint_sha256[:12]}...): "
+                             f"pass it with --checkpoint")
+        if file_sha256(checkpoint) != meta.checkpoint_sha256:
+            raise ValueError(f"{checkpoint} is not the checkpoint the file was exported from (sha256 differs)")
+        return build_model(config, checkpoint)
+    return build_model(config, seed=int(meta.raw.get("tadp.seed", "0")))
+
+
+def _compare(name: str, got: np.ndarray, expected: np.ndarray, tolerance: float) -> StageResult:
+    if got.shape != expected.shape:
+        return StageResult(name, False, tuple(expected.shape), note=f"shape {got.shape} != {expected.shape}")
+    if name in INTEGER_STAGES or not np.issubdtype(expected.dtype, np.floating):
+        same = bool(np.array_equal(got, expected))
+        return StageResult(name, same, tuple(expected.shape), note="" if same else "integer values differ")
+    if expected.size == 0:
+        return StageResult(name, True, tuple(expected.shape))
+    diff = float(np.abs(got.astype(np.float64) - expected).max())
+    peak = float(np.abs(expected).max())
+    rel = diff / max(peak, 1.0)
+    ok = diff <= tolerance or rel <= tolerance
+    return StageResult(name, ok, tuple(expected.shape), diff, rel,
+                       "" if ok else f"max abs {diff:.3e}, max rel {rel:.3e} > {tolerance:g}")
+
+
+def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels) -> tuple[float, float, bool]:
+    if len(a_boxes) != len(b_boxes):
+        return 0.0, float("inf"), False
+    if len(a_boxes) == 0:
+        return 1.0, 0.0, True
+    iou = bev_iou(a_boxes, b_boxes)
+    iou = np.where(a_labels[:, None] == b_labels[None, :], iou, 0.0)
+    best = iou.argmax(axis=1)
+    one_to_one = len(set(best.tolist())) == len(best)
+    min_iou = float(iou[np.arange(len(best)), best].min())
+    score_diff = float(np.abs(a_scores - b_scores[best]).max())
+    return min_iou, score_diff, one_to_one and min_iou >= 0.999 and score_diff <= 1e-4
+
+
+def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint: str | Path | None = None,
+               tolerance: float = 1e-4, threads: int = 2, workdir: str | Path | None = None) -> ParityReport:
+    onnx_path = Path(onnx_path)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+    check_contract(session)  # raises ContractError before any number is compared
+    meta = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+    model = model_for_onnx(meta, checkpoint)
+    torch.set_num_threads(threads)
+    names = list(STAGE_OUTPUTS)
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        stages_path = Path(tmp) / "stages.onnx"
+        export_onnx(model, stages_path, next(iter(clouds.values())), stages=True)
+        stages = ort.InferenceSession(str(stages_path), options, providers=["CPUExecutionProvider"])
+        results = []
+        for cloud_name, points in clouds.items():
+            points = np.ascontiguousarray(points, dtype=np.float32)
+            result = CloudResult(cloud_name, len(points))
+            got = stages.run(None, {"points": points})[len(OUTPUTS):]
+            with torch.no_grad():
+                expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
+            for name, g, e in zip(names, got, expected):
+                result.stages.append(_compare(name, g, e, tolerance))
+            # The production file against Detector.predict: the same boxes, matched one to one (near-equal
+            # scores may swap places), before NMS and after it.
+            prod = session.run(None, {"points": points})
+            with torch.no_grad():
+                ref = [t.numpy() for t in model.predict(torch.from_numpy(points))]
+            min_iou, score_diff, matched = _match_boxes(*ref, *prod)
+            result.stages.append(StageResult("boxes before NMS", matched, (len(ref[0]),), note="" if matched else
+                                             f"{len(ref[0])} vs {len(prod[0])} boxes, min IoU {min_iou:.6f}, "
+                                             f"max score diff {score_diff:.2e}"))
+            keep_t = rotated_nms(ref[0], ref[1], meta.nms_iou, meta.max_detections)
+            keep_o = rotated_nms(prod[0], prod[1], meta.nms_iou, meta.max_detections)
+            min_iou, score_diff, matched = _match_boxes(*(r[keep_t] for r in ref), *(p[keep_o] for p in prod))
+            result.boxes_torch, result.boxes_onnx = len(keep_t), len(keep_o)
+            result.min_box_iou, result.max_score_diff = min_iou, score_diff
+            result.stages.append(StageResult("boxes after NMS", matched, (len(keep_t),), note="" if matched else
+                                             f"{len(keep_t)} vs {len(keep_o)} boxes, min IoU {min_iou:.6f}, "
+                                             f"max score diff {score_diff:.2e}"))
+            result.ok = all(s.ok for s in result.stages)
+            results.append(result)
+    return ParityReport(str(onnx_path), meta.preset, tolerance, results)

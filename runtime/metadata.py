@@ -1,0 +1,47 @@
+"""What the ONNX file says about itself (``metadata_props`` written by ``tadp export``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+__all__ = ["ModelMetadata"]
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    preset: str
+    class_names: tuple[str, ...]
+    point_range: tuple[float, ...]
+    voxel_size: tuple[float, ...]
+    score_threshold: float
+    nms_iou: float
+    max_detections: int
+    pre_nms_top_k: int
+    weights: str
+    checkpoint_sha256: str
+    versions: dict
+    config: dict
+    raw: dict
+
+    @classmethod
+    def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
+        missing = [k for k in ("tadp.preset", "tadp.config", "tadp.class_names", "tadp.nms") if k not in props]
+        if missing:
+            raise ValueError(f"not a tadp export: metadata lacks {missing}")
+        nms = json.loads(props["tadp.nms"])
+        return cls(
+            preset=props["tadp.preset"],
+            class_names=tuple(json.loads(props["tadp.class_names"])),
+            point_range=tuple(json.loads(props["tadp.point_range"])),
+            voxel_size=tuple(json.loads(props["tadp.voxel_size"])),
+            score_threshold=float(nms["score_threshold"]),
+            nms_iou=float(nms["iou"]),
+            max_detections=int(nms["max_detections"]),
+            pre_nms_top_k=int(nms["pre_nms_top_k"]),
+            weights=props.get("tadp.weights", ""),
+            checkpoint_sha256=props.get("tadp.checkpoint_sha256", ""),
+            versions=json.loads(props.get("tadp.versions", "{}")),
+            config=json.loads(props["tadp.config"]),
+            raw=dict(props),
+        )

@@ -1,0 +1,125 @@
+"""The exported file: its contract, operators, metadata, the torch-free runtime, and parity on real frames."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper
+
+from tadp.export.onnx_export import export_onnx
+from tadp.export.parity import robustness_clouds, run_parity
+from tadp.models import build_model
+from tadp.runtime.contract import ContractError, check_contract
+from tadp.runtime.detector import Detector, InputError
+from conftest import FRAMES, load_frame
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "checkpoints" / "tadp_lite_kitti_car.safetensors"
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tmp_path_factory):
+    path = tmp_path_factory.mktemp("export") / "tiny.onnx"
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0, -25, -3, 0], [51, 25, 1, 1], (3000, 4)).astype(np.float32)
+    report = export_onnx(build_model("tiny"), path, points)
+    return path, report
+
+
+def test_contract_operators_and_opset(tiny_onnx):
+    path, report = tiny_onnx
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model, full_check=True)
+    assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
+    assert [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] == [18]
+    assert not any(n.op_type == "DeformConv" for n in model.graph.node)  # DCN is grid_sample + GEMM
+    assert "GridSample" in report.operators and "NonZero" in report.operators
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    check_contract(session)
+    (points,) = session.get_inputs()
+    assert points.name == "points" and points.shape == ["num_points", 4] and points.type == "tensor(float)"
+    assert [(o.name, o.type) for o in session.get_outputs()] == [
+        ("boxes", "tensor(float)"), ("scores", "tensor(float)"), ("labels", "tensor(int64)")]
+    assert session.get_outputs()[0].shape == ["num_detections", 7]
+
+
+def test_contract_violations_are_typed(tmp_path):
+    x = helper.make_tensor_value_info("cloud", TensorProto.FLOAT, ["n", 4])
+    y = helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["n", 4])
+    graph = helper.make_graph([helper.make_node("Identity", ["cloud"], ["boxes"])], "g", [x], [y])
+    session = ort.InferenceSession(helper.make_model(graph).SerializeToString(), providers=["CPUExecutionProvider"])
+    with pytest.raises(ContractError, match="input names"):
+        check_contract(session)
+    x = helper.make_tensor_value_info("points", TensorProto.FLOAT, [100, 4])
+    graph = helper.make_graph([helper.make_node("Identity", ["points"], ["boxes"])], "g", [x], [y])
+    session = ort.InferenceSession(helper.make_model(graph).SerializeToString(), providers=["CPUExecutionProvider"])
+    with pytest.raises(ContractError, match="fixed at 100"):
+        check_contract(session)
+
+
+def test_metadata_carries_what_the_runtime_needs(tiny_onnx):
+    path, _ = tiny_onnx
+    detector = Detector(path, threads=1)
+    meta = detector.metadata
+    assert meta.preset == "tiny" and meta.class_names == ("Car",)
+    assert meta.point_range == (0.0, -25.6, -3.0, 51.2, 25.6, 1.0) and meta.voxel_size == (0.2, 0.2, 0.1)
+    assert "NOT TRAINED" in meta.weights and meta.checkpoint_sha256 == ""
+    assert {"torch", "onnx", "onnxruntime", "onnxsim", "opset"} <= set(meta.versions)
+    assert json.loads(meta.raw["tadp.anchors"])[0]["size"] == [3.9, 1.6, 1.56]
+    assert meta.nms_iou == 0.01 and meta.max_detections == 100
+
+
+def test_runtime_runs_without_torch(tiny_onnx, kitti_dir):
+    path, _ = tiny_onnx
+    code = (
+        "import sys, numpy as np\n"
+        "from tadp.runtime.detector import Detector\n"
+        f"points = np.fromfile({str(kitti_dir / 'velodyne' / '000008.bin')!r}, np.float32).reshape(-1, 4)\n"
+        f"result = Detector({str(path)!r}, threads=1).detect(points)\n"
+        "assert 'torch' not in sys.modules, 'the runtime imported torch'\n"
+        "print(result.num_points, len(result.boxes))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[0] == "17238"
+
+
+def test_runtime_rejects_malformed_points(tiny_onnx):
+    detector = Detector(tiny_onnx[0], threads=1)
+    for bad in (np.zeros((10, 3), np.float32), np.zeros(8, np.float32), np.array([["a"] * 4])):
+        with pytest.raises(InputError):
+            detector.detect(bad)
+    assert detector.detect(np.zeros((0, 4), np.float32)).boxes == []
+    assert detector.detect(np.zeros((5, 6), np.float64)).num_points == 5  # extra columns dropped
+
+
+def _parity(kitti_dir, tmp_path, preset, checkpoint, robustness=True):
+    model = build_model(preset, checkpoint)
+    clouds = {f: load_frame(kitti_dir, f) for f in FRAMES}
+    if robustness:
+        clouds |= robustness_clouds(clouds["000008"], np.random.default_rng(0))
+    path = tmp_path / f"{preset}.onnx"
+    # Exported with one input (frame 000008), validated on every other cloud.
+    export_onnx(model, path, clouds["000008"], checkpoint=checkpoint)
+    report = run_parity(path, clouds, checkpoint=checkpoint, workdir=tmp_path)
+    print(report.summary())
+    assert report.ok, report.summary()
+    return report
+
+
+def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
+    checkpoint = SHIPPED if SHIPPED.exists() else None
+    report = _parity(kitti_dir, tmp_path, "tadp_lite_kitti_car", checkpoint)
+    if checkpoint is not None:  # a trained model must actually find cars on the real frames
+        assert sum(c.boxes_torch for c in report.clouds if c.name in FRAMES) > 0
+
+
+def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
+    # The same graph code as the shipped model at the paper's sizes; the odd clouds are covered above.
+    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False)

@@ -1,0 +1,72 @@
+"""Rotated NMS against a slow reference, and against axis-aligned NMS at yaw 0 (they must agree)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tadp.runtime.geometry import bev_iou
+from tadp.runtime.nms import rotated_nms
+
+
+def expected_fn(boxes, scores, threshold, limit=None):
+    """Greedy NMS one pair at a time."""
+    order = sorted(range(len(scores)), key=lambda i: -scores[i])
+    keep = []
+    for i in order:
+        if limit is not None and len(keep) >= limit:
+            break
+        if all(bev_iou(boxes[i:i + 1], boxes[j:j + 1])[0, 0] <= threshold for j in keep):
+            keep.append(i)
+    return keep
+
+
+def axis_aligned_iou(a, b):
+    ax0, ax1, ay0, ay1 = a[0] - a[3] / 2, a[0] + a[3] / 2, a[1] - a[4] / 2, a[1] + a[4] / 2
+    bx0, bx1, by0, by1 = b[0] - b[3] / 2, b[0] + b[3] / 2, b[1] - b[4] / 2, b[1] + b[4] / 2
+    inter = max(0, min(ax1, bx1) - max(ax0, bx0)) * max(0, min(ay1, by1) - max(ay0, by0))
+    return inter / (a[3] * a[4] + b[3] * b[4] - inter)
+
+
+def axis_aligned_nms(boxes, scores, threshold):
+    keep = []
+    for i in sorted(range(len(scores)), key=lambda i: -scores[i]):
+        if all(axis_aligned_iou(boxes[i], boxes[j]) <= threshold for j in keep):
+            keep.append(i)
+    return keep
+
+
+def random_boxes(rng, count, yaw=True):
+    boxes = np.zeros((count, 7))
+    boxes[:, :2] = rng.uniform(0, 20, (count, 2))
+    boxes[:, 3] = rng.uniform(2, 5, count)
+    boxes[:, 4] = rng.uniform(1, 2.5, count)
+    boxes[:, 5] = 1.5
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, count) if yaw else 0.0
+    return boxes, rng.uniform(0, 1, count)
+
+
+@pytest.mark.parametrize("threshold", [0.01, 0.1, 0.5])
+def test_matches_slow_reference(threshold):
+    boxes, scores = random_boxes(np.random.default_rng(0), 150)
+    assert rotated_nms(boxes, scores, threshold).tolist() == expected_fn(boxes, scores, threshold)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.2, 0.7])
+def test_yaw_zero_equals_axis_aligned(threshold):
+    boxes, scores = random_boxes(np.random.default_rng(1), 200, yaw=False)
+    assert rotated_nms(boxes, scores, threshold).tolist() == axis_aligned_nms(boxes, scores, threshold)
+
+
+def test_max_detections_and_empty():
+    boxes, scores = random_boxes(np.random.default_rng(2), 50)
+    assert rotated_nms(boxes, scores, 0.5, max_detections=3).tolist() == expected_fn(boxes, scores, 0.5, 3)
+    assert rotated_nms(np.zeros((0, 7)), np.zeros(0), 0.5).tolist() == []
+
+
+def test_rotated_duplicate_is_suppressed_but_rotated_neighbour_kept():
+    car = [10, 5, -1, 4, 1.6, 1.5, 0.3]
+    same = [10, 5, -1, 4, 1.6, 1.5, 0.3 + np.pi]  # the same rectangle, heading reversed
+    crossing = [10, 5, -1, 4, 1.6, 1.5, 0.3 + np.pi / 2]  # IoU 1.6^2 / (2 * 6.4 - 2.56) = 0.25
+    keep = rotated_nms(np.array([car, same, crossing]), np.array([0.9, 0.8, 0.7]), 0.3)
+    assert keep.tolist() == [0, 2]
