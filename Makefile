@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
 export TADP_KITTI_DIR
 
-.PHONY: setup test export parity
+.PHONY: setup test export parity serve
 
 PRESET ?= tadp_lite_kitti_car
 ONNX := artifacts/$(PRESET).onnx
@@ -34,3 +34,6 @@ export: $(STAMP)
 
 parity: $(ONNX)
 	$(BIN)/tadp parity --onnx $(ONNX) --report artifacts/parity-$(PRESET).json
+
+serve: $(ONNX)
+	$(BIN)/tadp serve --onnx $(ONNX)

@@ -151,7 +151,7 @@ def export_onnx(model: Detector, path: str | Path, example_points: np.ndarray | 
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     model = model.eval()
-    adapter = StagesAdapter(model) if stages else PredictAdapter(model)
+    adapter = (StagesAdapter(model) if stages else PredictAdapter(model)).eval()
     output_names = [o.name for o in OUTPUTS] + (list(STAGE_OUTPUTS) if stages else [])
     points = torch.as_tensor(np.asarray(example_points, dtype=np.float32))
     with torch.no_grad():

@@ -162,6 +162,27 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import os
+    from pathlib import Path
+
+    import uvicorn
+
+    from tadp.service.app import create_app
+    from tadp.service.settings import Settings
+
+    overrides = {k: v for k, v in (("model_path", args.onnx), ("host", args.host), ("port", args.port),
+                                   ("threads", args.threads)) if v is not None}
+    settings = Settings(**overrides)
+    if not Path(settings.model_path).exists():
+        preset = Path(settings.model_path).stem
+        print(f"{settings.model_path} is missing: exporting {preset} first")
+        _export(argparse.Namespace(preset=preset, checkpoint=None, out=settings.model_path))
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
+                timeout_graceful_shutdown=settings.graceful_shutdown_s, log_level=os.environ.get("TADP_LOG", "info"))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
@@ -223,6 +244,13 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--json", default=None)
     evaluate.set_defaults(run=_eval)
 
+    serve = commands.add_parser("serve", help="serve POST /detect over HTTP (settings also from TADP_* env vars)")
+    serve.add_argument("--onnx", default=None, help=f"default: artifacts/{DEFAULT_PRESET}.onnx (exported if missing)")
+    serve.add_argument("--host", default=None, help="default 127.0.0.1")
+    serve.add_argument("--port", type=int, default=None, help="default 8000")
+    serve.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default 2)")
+    serve.set_defaults(run=_serve)
+
     synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
     synth.add_argument("--out", required=True)
     synth.add_argument("--frames", type=int, required=True)
@@ -252,5 +280,5 @@ def main(argv: list[str] | None = None) -> int:
     return int(args.run(args) or 0)
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # python -m tadp.cli
     sys.exit(main())

@@ -51,3 +51,19 @@ def voxel_indices(points: np.ndarray, batch: int = 0) -> np.ndarray:
     xyz = np.unique(cell[inside], axis=0)
     zyx = xyz[:, ::-1]
     return np.concatenate([np.full((len(zyx), 1), batch), zyx], axis=1).astype(np.int32)
+
+
+@pytest.fixture(scope="session")
+def shipped_onnx(tmp_path_factory):
+    """The default preset exported once per session, with the shipped checkpoint when it is in the checkout."""
+    from tadp.export.onnx_export import export_onnx
+    from tadp.models import build_model
+
+    root = Path(__file__).resolve().parents[1]
+    checkpoint = root / "checkpoints" / "tadp_lite_kitti_car.safetensors"
+    checkpoint = checkpoint if checkpoint.exists() else None
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0, -40, -3, 0], [70, 40, 1, 1], (20000, 4)).astype(np.float32)
+    path = tmp_path_factory.mktemp("shipped") / "tadp_lite_kitti_car.onnx"
+    export_onnx(build_model("tadp_lite_kitti_car", checkpoint), path, points, checkpoint=checkpoint)
+    return path, checkpoint

@@ -1,0 +1,61 @@
+"""Request and response schemas of the HTTP API."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, Field
+
+__all__ = ["BoxOut", "ModelRef", "Timing", "DetectResponse", "ErrorBody", "ErrorResponse", "ModelInfo", "Health"]
+
+
+class BoxOut(BaseModel):
+    """A detection in the LiDAR frame (x forward, y left, z up): centre and size in metres, yaw in radians."""
+
+    x: float
+    y: float
+    z: float
+    l: float
+    w: float
+    h: float
+    yaw: float
+    score: float
+    label: str
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+    sha256: str
+
+
+class Timing(BaseModel):
+    decode: float = Field(description="body decoding, ms")
+    inference: float = Field(description="onnxruntime, ms")
+    nms: float = Field(description="rotated NMS, ms")
+
+
+class DetectResponse(BaseModel):
+    boxes: list[BoxOut]
+    num_points: int = Field(description="points received")
+    num_points_dropped: int = Field(description="points with a NaN or infinite value, dropped")
+    model: ModelRef
+    timing_ms: Timing
+    kitti_labels: str | None = Field(None, description="KITTI label_2 lines, when a calibration was sent")
+
+
+class ErrorBody(BaseModel):
+    code: str
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    error: ErrorBody
+
+
+class ModelInfo(BaseModel):
+    name: str
+    sha256: str
+    metadata: dict[str, str]
+
+
+class Health(BaseModel):
+    status: str

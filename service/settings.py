@@ -1,0 +1,22 @@
+"""Service settings, from environment variables prefixed ``TADP_`` (pydantic-settings)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TADP_", extra="ignore")
+
+    model_path: str = Field("artifacts/tadp_lite_kitti_car.onnx", description="the ONNX file to serve")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    threads: int = Field(2, ge=1, description="onnxruntime intra-op threads")
+    max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="request body limit, checked while reading")
+    max_points: int = Field(2_000_000, ge=1, description="points per request")
+    max_concurrency: int = Field(4, ge=1, description="detect requests at once; more get 503 with Retry-After")
+    api_key: str | None = Field(None, description="when set, /detect and /v1/model need header X-API-Key")
+    graceful_shutdown_s: float = Field(30.0, ge=0, description="time in-flight requests get to finish on stop")
