@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
 export TADP_KITTI_DIR
 
-.PHONY: setup test export parity serve
+.PHONY: setup test export parity serve bench train
 
 PRESET ?= tadp_lite_kitti_car
 ONNX := artifacts/$(PRESET).onnx
@@ -37,3 +37,13 @@ parity: $(ONNX)
 
 serve: $(ONNX)
 	$(BIN)/tadp serve --onnx $(ONNX)
+
+bench: $(STAMP)
+	$(BIN)/tadp bench --preset $(PRESET) --json artifacts/bench.json --markdown artifacts/bench.md
+
+# The shipped checkpoint's recipe (see the model card in README.md): data, then a time-bounded run.
+train: $(STAMP)
+	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
+	$(BIN)/tadp synth --out runs/synth/train --frames 1600 --seed 0
+	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --out runs/$(PRESET) \
+	  --epochs 4 --lr-decay-every 1 --batch-size 4 --threads 1 --max-minutes 95 --seed 0

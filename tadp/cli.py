@@ -183,6 +183,32 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.export.benchmark import run_benchmark, to_markdown
+    from tadp.runtime.kitti import read_points
+
+    paths = _kitti_frames()
+    if not paths:
+        raise SystemExit("tadp bench: needs the KITTI frames (set TADP_KITTI_DIR)")
+    wanted = ["000008", "000001"] if args.quick else [Path(p).stem for p in paths]
+    frames = {f"KITTI {Path(p).stem}": read_points(p) for p in paths if Path(p).stem in wanted}
+    preset = "tiny" if args.quick else args.preset
+    checkpoint = None if args.quick else (args.checkpoint or _default_checkpoint(preset))
+    report = run_benchmark(preset, checkpoint, frames, threads=args.threads, repeat=1 if args.quick else args.repeat,
+                           quick=args.quick, service_requests=2 if args.quick else args.requests)
+    text = to_markdown(report)
+    print(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    if args.markdown:
+        Path(args.markdown).write_text(text + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
@@ -250,6 +276,17 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=None, help="default 8000")
     serve.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default 2)")
     serve.set_defaults(run=_serve)
+
+    bench = commands.add_parser("bench", help="onnxruntime vs PyTorch vs spconv, per stage, on the real frames")
+    bench.add_argument("--preset", default=DEFAULT_PRESET)
+    bench.add_argument("--checkpoint", default=None)
+    bench.add_argument("--quick", action="store_true", help="smoke mode: tiny preset, two frames, one run")
+    bench.add_argument("--threads", type=int, default=2)
+    bench.add_argument("--repeat", type=int, default=5)
+    bench.add_argument("--requests", type=int, default=10, help="requests per client in the service load test")
+    bench.add_argument("--json", default=None)
+    bench.add_argument("--markdown", default=None)
+    bench.set_defaults(run=_bench)
 
     synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
     synth.add_argument("--out", required=True)
