@@ -19,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tadp.runtime.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, lidar_to_camera_boxes,
-                                write_labels)
+from tadp.runtime.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, camera_to_lidar_boxes,
+                                lidar_to_camera_boxes, write_labels)
 
 __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "SceneObject"]
 
-SYNTH_VERSION = "1"
+SYNTH_VERSION = "2"  # 2: a car is labelled by the points inside its box as read back from the label file
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
 
@@ -299,14 +299,22 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     keep = np.isfinite(depth) & (depth < MAX_RANGE)
     dropout = 0.04 + 0.25 * np.clip(depth / MAX_RANGE, 0, 1) + 0.6 * glass
     keep &= rng.random(shape) >= dropout
-    first_hits = np.array([np.sum(keep & (owner == i)) for i in range(len(objects))])
     xyz = _DIRECTIONS * np.where(keep, measured, 0)[..., None]
     intensity = np.clip(reflect * (1 - 0.3 * np.clip(depth / 80, 0, 1)) + rng.normal(0, 0.04, shape), 0, 0.99)
     points = np.concatenate([xyz[keep], intensity[keep][:, None]], axis=1).astype(np.float32)
-    return points, _labels(objects, first_hits, would_hit, rng)
+    # Visibility is what reached the object first; the label count is what a reader finds inside its box.
+    first_hits = np.array([np.sum(keep & (owner == i)) for i in range(len(objects))])
+    return points, _labels(objects, points, first_hits, would_hit, rng)
 
 
-def _labels(objects: list[SceneObject], first_hits: np.ndarray, would_hit: np.ndarray,
+def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
+    d = points[:, :3].astype(np.float64) - box[:3]
+    c, s = math.cos(-box[6]), math.sin(-box[6])
+    u, v = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    return int(((np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)).sum())
+
+
+def _labels(objects: list[SceneObject], points: np.ndarray, first_hits: np.ndarray, would_hit: np.ndarray,
             rng: np.random.Generator) -> list[KittiObject]:
     calib = KITTI_CALIBRATION
     labels = []
@@ -318,14 +326,16 @@ def _labels(objects: list[SceneObject], first_hits: np.ndarray, would_hit: np.nd
     for i, obj in enumerate(objects):
         if truncation[i] >= 0.99 or boxes_2d[i, 2] - boxes_2d[i, 0] < 1:
             continue  # outside the camera's view: KITTI labels only what image 2 sees
-        points = int(first_hits[i])
-        if points == 0:
+        # The box as a reader gets it back from the label file (centimetre rounding included).
+        written = np.round(camera[i], 2)
+        count = _points_in_box(points, camera_to_lidar_boxes(written[None], calib)[0])
+        if count == 0:
             continue
-        if points < 5 and obj.kind in ("Car", "Van"):
+        if count < 5 and obj.kind in ("Car", "Van"):
             labels.append(KittiObject("DontCare", -1, -1, -10, boxes_2d[i], np.array([-1.0, -1, -1]),
                                       np.array([-1000.0, -1000, -1000]), -10))
             continue
-        visible = points / max(would_hit[i], 1)
+        visible = first_hits[i] / max(would_hit[i], 1)
         occluded = 0 if visible >= 0.8 else 1 if visible >= 0.5 else 2 if visible >= 0.2 else 3
         x, y, z, l, h, w, ry = camera[i]
         alpha = (ry - math.atan2(x, z) + math.pi) % (2 * math.pi) - math.pi

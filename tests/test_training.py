@@ -1,0 +1,171 @@
+"""Training parts: the KITTI reader on real labels, the synthetic generator, targets, losses, a short run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tadp.models.training.dataset import KittiDataset, augment
+from tadp.models.training.losses import focal_loss, iou_loss, sine_difference, smooth_l1
+from tadp.models.training.synth import KITTI_CALIBRATION, generate_frame, write_dataset
+from tadp.models.training.targets import assign_targets, direction_targets
+from tadp.runtime.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels
+from conftest import FRAMES, load_frame
+
+
+def points_in_box(points: np.ndarray, box: np.ndarray) -> int:
+    d = points[:, :3] - box[:3]
+    c, s = math.cos(-box[6]), math.sin(-box[6])
+    u, v = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    return int(((abs(u) <= box[3] / 2) & (abs(v) <= box[4] / 2) & (abs(d[:, 2]) <= box[5] / 2)).sum())
+
+
+def test_reader_boxes_hold_the_points_the_labels_imply(kitti_dir):
+    """Each labelled car, converted camera -> LiDAR with its frame's calib, holds LiDAR points, many when it is
+    near and unoccluded; the same box lifted by 1.5 heights holds far fewer (the conversion is right)."""
+    cars = 0
+    for frame in FRAMES:
+        points = load_frame(kitti_dir, frame)
+        calib = Calibration.from_file(kitti_dir / "calib" / f"{frame}.txt")
+        for obj in read_labels(kitti_dir / "label_2" / f"{frame}.txt"):
+            if obj.type != "Car":
+                continue
+            box = camera_to_lidar_boxes(obj.camera_box[None], calib)[0]
+            inside = points_in_box(points, box)
+            shifted = box.copy()
+            shifted[2] += 1.5 * box[5]
+            assert inside > 5, (frame, obj.location)
+            assert points_in_box(points, shifted) < inside / 3
+            if np.hypot(*box[:2]) < 10 and obj.occluded == 0:
+                assert inside > 500
+            cars += 1
+    assert cars == 11
+    # mmdetection3d counts 377 points in 000000's pedestrian (SOURCES.md).
+    calib = Calibration.from_file(kitti_dir / "calib" / "000000.txt")
+    ped = [o for o in read_labels(kitti_dir / "label_2" / "000000.txt") if o.type == "Pedestrian"][0]
+    assert abs(points_in_box(load_frame(kitti_dir, "000000"), camera_to_lidar_boxes(ped.camera_box[None], calib)[0])
+               - 377) <= 2
+
+
+def test_dataset_fov_crop_difficulty_and_ignored_classes(kitti_dir):
+    dataset = KittiDataset(kitti_dir, similar={"Car": ("Van", "Truck")})
+    sample = dataset[dataset.frames.index("000001")]
+    assert len(sample.points) < len(load_frame(kitti_dir, "000001")) / 3  # camera FOV only
+    assert len(sample.gt_boxes) == 1 and len(sample.ignore_boxes) == 1  # the Truck is ignored, not negative
+    levels = [difficulty(o) for o in read_labels(kitti_dir / "label_2" / "000008.txt") if o.type == "Car"]
+    assert levels == [-1, 1, -1, 1, 1, 0]  # truncated 0.88 / occluded 3 cars fall outside every level
+
+
+def test_generator_is_deterministic_and_its_labels_are_consistent(tmp_path):
+    a_points, a_labels = generate_frame(7)
+    b_points, b_labels = generate_frame(7)
+    assert np.array_equal(a_points, b_points) and [o.__dict__.keys() for o in a_labels]
+    assert generate_frame(8)[0].shape != a_points.shape or not np.array_equal(generate_frame(8)[0], a_points)
+    write_dataset(tmp_path, 6, seed=3, progress=False)
+    dataset = KittiDataset(tmp_path, fov_only=False)
+    cars = occluded = 0
+    for i in range(len(dataset)):
+        sample = dataset[i]
+        labels = read_labels(tmp_path / "label_2" / f"{dataset.frames[i]}.txt")
+        for obj, box in zip([o for o in labels if o.type == "Car"], sample.gt_boxes):
+            count = points_in_box(sample.points, box)
+            assert count >= 5  # every labelled car has points
+            cars += 1
+            occluded += obj.occluded > 0
+        for obj in labels:
+            assert obj.type in ("Car", "Van", "Pedestrian", "Cyclist", "DontCare")
+    assert cars > 20 and 0 < occluded < cars
+    assert Calibration.from_file(tmp_path / "calib" / "000000.txt").P2[0, 0] == pytest.approx(721.5377)
+
+
+def test_occlusion_level_follows_visibility():
+    """A car hidden behind another along the same ray gets a higher occlusion level than the one in front."""
+    found = False
+    for seed in range(40):
+        _, labels = generate_frame(seed)
+        cars = [o for o in labels if o.type == "Car"]
+        for near in cars:
+            for far in cars:
+                same_bearing = abs(math.atan2(near.location[0], near.location[2])
+                                   - math.atan2(far.location[0], far.location[2])) < 0.02
+                if same_bearing and far.location[2] > near.location[2] + 6 and near.location[2] < 25:
+                    assert far.occluded >= near.occluded
+                    found = True
+    assert found
+
+
+def test_augmentation_moves_points_and_boxes_together(kitti_dir):
+    sample = KittiDataset(kitti_dir, ["000008"])[0]
+    moved = augment(sample, np.random.default_rng(0))
+    for before, after in zip(sample.gt_boxes, moved.gt_boxes):
+        assert points_in_box(moved.points, after) == points_in_box(sample.points, before)
+
+
+def box(x, y, l=3.9, w=1.6, yaw=0.0):
+    return np.array([x, y, -1.0, l, w, 1.56, yaw])
+
+
+def test_target_assignment_hand_made():
+    anchors = np.stack([box(0, 0), box(0, 0, yaw=math.pi / 2), box(0.5, 0), box(10, 0), box(30, 0), box(0, 0.5)])
+    gt = np.stack([box(0, 0)])
+    ignore = np.stack([box(30, 0.2)])
+    targets = assign_targets(anchors, gt, np.array([0]), ignore)
+    # IoU with the gt: 1, 1.6^2 / (2 * 6.24 - 2.56) = 0.258, 3.4 / 4.4 = 0.773, 0, 0 (on the ignored box),
+    # 4.29 / 8.19 = 0.524 (between 0.45 and 0.6: ignored)
+    assert targets.labels.tolist() == [0, -1, 0, -1, -2, -2]
+    assert targets.matched.tolist() == [0, -1, 0, -1, -1, -1]
+    # A box that no anchor reaches 0.6 with still claims its best anchor.
+    lonely = assign_targets(anchors[3:4], np.stack([box(10.6, 0.4)]), np.array([0]), np.zeros((0, 7)))
+    assert lonely.labels.tolist() == [0]
+    assert direction_targets(np.array([0.0, 1.0, math.pi, -2.0]), 2, 0.78539).tolist() == [1, 0, 0, 1]
+
+
+def test_losses_hand_computed():
+    p = torch.tensor([[0.9], [0.2]])
+    t = torch.tensor([[1.0], [0.0]])
+    expected = 0.25 * 0.1 ** 2 * -math.log(0.9) + 0.75 * 0.2 ** 2 * -math.log(0.8)
+    assert focal_loss(p, t, torch.ones(2)).item() == pytest.approx(expected, rel=1e-5)
+    assert focal_loss(p, t, torch.tensor([1.0, 0.0])).item() == pytest.approx(0.25 * 0.01 * -math.log(0.9), rel=1e-5)
+    beta = 1 / 9
+    assert smooth_l1(torch.tensor([0.05, -0.5])).tolist() == pytest.approx([0.5 * 0.05 ** 2 / beta, 0.5 - beta / 2])
+    pred, target = torch.zeros(1, 7), torch.zeros(1, 7)
+    pred[0, 6], target[0, 6] = 0.3, 0.3 + math.pi  # a half-turn apart: the sine difference does not see it
+    a, b = sine_difference(pred, target)
+    assert (a - b).abs().max().item() < 1e-6
+    assert iou_loss(torch.tensor([0.2]), torch.tensor([0.6])).item() == pytest.approx(0.0)
+    assert iou_loss(torch.tensor([0.0]), torch.tensor([1.0])).item() == pytest.approx(1.0 - beta / 2)
+
+
+def test_tiny_training_loss_falls(tmp_path):
+    from tadp.models.training.train import TrainConfig, load_training_state, train
+
+    write_dataset(tmp_path / "data", 4, seed=11, progress=False)
+    config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2)
+    logs = []
+    last = train("tiny", tmp_path / "data", tmp_path / "run", config, progress=False, log=logs.append)
+    import json
+
+    state = json.loads(last.with_suffix(".json").read_text())
+    assert state["epoch"] == 12 and state["step"] == 24
+    # Resume picks up the optimizer and step count.
+    config.epochs = 13
+    train("tiny", tmp_path / "data", tmp_path / "run", config, resume=True, progress=False, log=logs.append)
+    assert any("resumed" in line for line in logs)
+    assert json.loads(last.with_suffix(".json").read_text())["step"] == 26
+    # The loss falls: compare the first and last recorded losses on the same frames, eval mode.
+    from tadp.models import build_model
+    from tadp.models.training.dataset import KittiDataset
+    from tadp.models.training.train import compute_losses
+
+    dataset = KittiDataset(tmp_path / "data")
+    samples = [dataset[i] for i in range(len(dataset))]
+
+    def loss_of(model):
+        with torch.no_grad():
+            maps = model([torch.from_numpy(s.points) for s in samples])
+        return compute_losses(model, maps, samples, config.weights)["total"].item()
+
+    assert loss_of(build_model("tiny", last)) < 0.85 * loss_of(build_model("tiny", seed=0))
