@@ -1,0 +1,29 @@
+"""The benchmark's quick mode (what CI runs): every contender measured, stages attributed, service loaded."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tadp.export.benchmark import STAGES, run_benchmark, to_markdown
+from conftest import load_frame
+
+
+def test_quick_benchmark(kitti_dir):
+    frames = {"KITTI 000008": load_frame(kitti_dir, "000008")}
+    report = run_benchmark("tiny", None, frames, threads=1, repeat=1, quick=True, service_requests=2)
+    assert report["gemm_peak_gflops"] > 1
+    row = report["clouds"]["KITTI 000008"]
+    assert row["points"] == 17238 and row["voxels"] > 10000
+    assert row["onnx_ms"] > 0 and row["eager_ms"] > 0 and row["nms_ms"] >= 0
+    assert set(row["onnx_stage_ms"]) == set(STAGES)
+    assert row["onnx_stage_ms"]["index maps"] > 0 and row["onnx_stage_ms"]["voxelize"] > 0
+    # The profiled stages account for the graph's time (profiling adds overhead, so allow a wide band).
+    assert 0.3 * row["onnx_ms"] < sum(row["onnx_stage_ms"].values()) < 3 * row["onnx_ms"]
+    assert np.isfinite(row["spconv_backbone_ms"]) and row["spconv_backbone_ms"] > 0
+    service = report["service"]
+    for clients in ("1", "2", "4"):
+        s = service[clients]
+        assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] and s["requests_per_s"] > 0
+    assert service["peak_rss_mb"] > 50
+    table = to_markdown(report)
+    assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
