@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
 export TADP_KITTI_DIR
 
-.PHONY: setup test export parity serve bench train
+.PHONY: setup test export parity serve bench train card
 
 PRESET ?= tadp_lite_kitti_car
 ONNX := artifacts/$(PRESET).onnx
@@ -47,3 +47,12 @@ train: $(STAMP)
 	$(BIN)/tadp synth --out runs/synth/train --frames 1600 --seed 0
 	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --out runs/$(PRESET) \
 	  --epochs 4 --lr-decay-every 1 --batch-size 4 --threads 1 --max-minutes 95 --seed 0
+
+# The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
+card: $(ONNX)
+	$(BIN)/tadp detect runs/synth/val/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/val \
+	  --calib runs/synth/val/calib --json runs/card/val.json
+	$(BIN)/tadp eval --gt runs/synth/val --pred runs/card/val --json runs/card/val-eval.json
+	$(BIN)/tadp detect $(TADP_KITTI_DIR)/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/kitti \
+	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png
+	$(BIN)/tadp eval --gt $(TADP_KITTI_DIR) --pred runs/card/kitti --json runs/card/kitti-eval.json

@@ -25,7 +25,8 @@ import numpy as np
 from .geometry import bev_iou, iou_3d
 from .kitti import KittiObject, read_labels
 
-__all__ = ["FrameAnnotations", "evaluate", "evaluate_folders", "format_table", "MIN_OVERLAPS", "evaluate_frames"]
+__all__ = ["FrameAnnotations", "evaluate", "evaluate_folders", "format_table", "MIN_OVERLAPS", "evaluate_frames",
+           "recall_summary"]
 
 METRICS = ("bbox", "bev", "3d")
 MIN_HEIGHT = (40, 25, 25)
@@ -377,3 +378,30 @@ def evaluate_frames(root: str | Path, predictions: dict, frames: list[str], clas
     result = evaluate(gts, dts, (cls,))[cls]["strict"]
     return {"bev_AP40_moderate": result["bev"]["AP40"][1], "3d_AP40_moderate": result["3d"]["AP40"][1],
             "3d_AP40": result["3d"]["AP40"]}
+
+
+def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls: str = "Car",
+                   min_iou: float = 0.5, similar=("Van", "Truck", "DontCare")) -> dict:
+    """A plain count, not a benchmark metric: how many ``cls`` boxes (any difficulty) a detection overlaps with
+    BEV IoU >= ``min_iou`` (each detection matches at most one box, best score first), and how many detections
+    match neither such a box nor one of the ``similar`` classes (BEV IoU >= 0.3 with a Van or Truck, or 2D overlap
+    with a DontCare region)."""
+    found = total = false_positives = 0
+    for gt, dt in zip(gts, dts):
+        targets = [i for i in range(len(gt)) if gt.name[i] == cls]
+        others = [i for i in range(len(gt)) if gt.name[i] in similar and gt.name[i] != "DontCare"]
+        care = np.array([gt.bbox[i] for i in range(len(gt)) if gt.name[i] == "DontCare"]).reshape(-1, 4)
+        detections = [j for j in np.argsort(-dt.score) if dt.name[j] == cls]
+        total += len(targets)
+        iou = bev_iou(dt.bev_boxes(), gt.bev_boxes()) if len(dt) and len(gt) else np.zeros((len(dt), len(gt)))
+        in_care = _box_overlap_2d(dt.bbox, care, 0).max(axis=1) > 0.5 if len(care) and len(dt) else \
+            np.zeros(len(dt), bool)
+        taken = set()
+        for j in detections:
+            candidates = [i for i in targets if i not in taken and iou[j, i] >= min_iou]
+            if candidates:
+                taken.add(max(candidates, key=lambda i: iou[j, i]))
+            elif not (others and iou[j, others].max() >= 0.3) and not in_care[j]:
+                false_positives += 1
+        found += len(taken)
+    return {"class": cls, "found": found, "total": total, "false_positives": false_positives, "min_iou": min_iou}

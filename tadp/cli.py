@@ -155,8 +155,21 @@ def _eval(args: argparse.Namespace) -> int:
 
     from tadp.runtime.evaluation import evaluate_folders, format_table
 
-    results = evaluate_folders(args.gt, args.pred, tuple(args.classes.split(",")))
+    classes = tuple(args.classes.split(","))
+    results = evaluate_folders(args.gt, args.pred, classes)
     print(format_table(results))
+    from tadp.runtime.evaluation import FrameAnnotations, recall_summary
+    from tadp.runtime.kitti import read_labels
+
+    labels = Path(args.gt) / "label_2" if (Path(args.gt) / "label_2").is_dir() else Path(args.gt)
+    frames = sorted(p.stem for p in labels.glob("*.txt"))
+    read = lambda folder, f: FrameAnnotations.from_objects(  # noqa: E731
+        read_labels(folder / f"{f}.txt") if (folder / f"{f}.txt").exists() else [])
+    summary = recall_summary([read(labels, f) for f in frames], [read(Path(args.pred), f) for f in frames],
+                             classes[0])
+    results["recall_summary"] = summary
+    print(f"{summary['class']}: {summary['found']} of {summary['total']} labelled boxes found at BEV IoU >= "
+          f"{summary['min_iou']}; {summary['false_positives']} false positives")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0

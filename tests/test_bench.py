@@ -13,7 +13,7 @@ def test_quick_benchmark(kitti_dir):
     report = run_benchmark("tiny", None, frames, threads=1, repeat=1, quick=True, service_requests=2)
     assert report["gemm_peak_gflops"] > 1
     row = report["clouds"]["KITTI 000008"]
-    assert row["points"] == 17238 and row["voxels"] > 10000
+    assert row["points"] == 17238 and row["voxels"] > 1000  # tiny: 51.2 x 51.2 m at 0.2 m voxels
     assert row["onnx_ms"] > 0 and row["eager_ms"] > 0 and row["nms_ms"] >= 0
     assert set(row["onnx_stage_ms"]) == set(STAGES)
     assert row["onnx_stage_ms"]["index maps"] > 0 and row["onnx_stage_ms"]["voxelize"] > 0

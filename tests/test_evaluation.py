@@ -162,3 +162,14 @@ def test_validation_split_size_runs_under_a_minute():
     assert 0 < ap(result, "3d", "AP40", level=1) < 100
     print(f"3769 frames, {sum(map(len, dts))} predictions: {elapsed:.1f} s")
     assert elapsed < 60
+
+
+def test_recall_summary_counts():
+    from tadp.runtime.evaluation import recall_summary
+
+    gt = frames([car(2.0, 20.0), car(-8.0, 40.0), car(5.0, 30.0, name="Van")])
+    dt = frames([car(2.0, 20.0, score=0.9), car(2.1, 20.0, score=0.8), car(5.0, 30.0, score=0.7),
+                 car(9.0, 50.0, score=0.6)])
+    # the first finds car 1; its twin finds nothing left (false positive); the one on the Van is ignored; the
+    # last is far from everything (false positive); car 2 is missed.
+    assert recall_summary(gt, dt) == {"class": "Car", "found": 1, "total": 2, "false_positives": 2, "min_iou": 0.5}
