@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_benchmark", "to_markdown"]
+__all__ = ["run_benchmark", "to_markdown", "median_ms"]
 
 STAGES = ("voxelize", "index maps", "sparse backbone", "neck", "head", "decode")
 
@@ -60,7 +60,8 @@ def _stage_of(stack: str) -> str:
     return "decode"
 
 
-def _median_ms(fn, repeat: int, warmup: int = 1) -> float:
+def median_ms(fn, repeat: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in ms over ``repeat`` runs after ``warmup`` untimed ones."""
     for _ in range(warmup):
         fn()
     times = []
@@ -81,7 +82,7 @@ def _onnx_worker(production: str, profiling: str, clouds: dict, threads: int, re
     session = ort.InferenceSession(production, options, providers=["CPUExecutionProvider"])
     out = {"end_to_end_ms": {}, "stage_ms": {}}
     for name, points in clouds.items():
-        out["end_to_end_ms"][name] = _median_ms(lambda: session.run(None, {"points": points}), repeat)
+        out["end_to_end_ms"][name] = median_ms(lambda: session.run(None, {"points": points}), repeat)
     graph = onnx.load(profiling)
     stage_of_node = {}
     for node in graph.graph.node:
@@ -110,7 +111,7 @@ def _gemm_peak(threads: int) -> float:
 
     torch.set_num_threads(threads)
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    ms = _median_ms(lambda: a @ b, 5, warmup=2)
+    ms = median_ms(lambda: a @ b, 5, warmup=2)
     return 2 * 2048 ** 3 / (ms / 1e3) / 1e9
 
 
@@ -256,9 +257,9 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             with torch.no_grad():
                 features, coords = model.voxelize(tensor)
                 indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
-                eager = _median_ms(lambda: model.predict(tensor), repeat)
+                eager = median_ms(lambda: model.predict(tensor), repeat)
                 boxes, scores, _ = (t.numpy() for t in model.predict(tensor))
-            nms_ms = _median_ms(lambda: rotated_nms(boxes, scores, model.config.post.nms_iou,
+            nms_ms = median_ms(lambda: rotated_nms(boxes, scores, model.config.post.nms_iou,
                                                     model.config.post.max_detections), repeat)
             row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
                    "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
@@ -292,8 +293,8 @@ def _backbone_vs_spconv(model, features, indices, repeat):
             return float("nan"), float("nan")
         shape = model.backbone_3d.sparse_shape
         with torch.no_grad():
-            t_ref = _median_ms(lambda: ref(spconv.SparseConvTensor(features, indices, shape, 1)), repeat)
-            t_ours = _median_ms(lambda: model.backbone_3d(ours_sp.SparseConvTensor(features, indices, shape, 1)),
+            t_ref = median_ms(lambda: ref(spconv.SparseConvTensor(features, indices, shape, 1)), repeat)
+            t_ours = median_ms(lambda: model.backbone_3d(ours_sp.SparseConvTensor(features, indices, shape, 1)),
                                 repeat)
         return t_ref, t_ours
     finally:

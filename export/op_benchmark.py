@@ -8,7 +8,6 @@ kernels give wrong features with more threads.
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -20,6 +19,8 @@ import torch
 
 from tadp.models.ops import sparse as sp
 from tadp.models.ops.deform_conv import DeformConv2d
+
+from .benchmark import median_ms
 
 # KITTI car range and voxel grid, (x, y, z) order for the points.
 POINT_RANGE = np.array([0.0, -40.0, -3.0, 70.4, 40.0, 1.0])
@@ -34,17 +35,6 @@ def frame_voxel_sites(path: str) -> np.ndarray:
     grid = np.round((POINT_RANGE[3:] - POINT_RANGE[:3]) / VOXEL_SIZE).astype(np.int64)
     cell = np.unique(cell[((cell >= 0) & (cell < grid)).all(axis=1)], axis=0)
     return np.concatenate([np.zeros((len(cell), 1)), cell[:, ::-1]], axis=1).astype(np.int32)
-
-
-def median_ms(fn, repeat: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
 
 
 class _SparseLayer(torch.nn.Module):
