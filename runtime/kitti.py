@@ -35,19 +35,26 @@ class Calibration:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "Calibration":
+        return cls.from_text(Path(path).read_text(), str(path))
+
+    @classmethod
+    def from_text(cls, text: str, source: str = "calib") -> "Calibration":
         values: dict[str, np.ndarray] = {}
-        for line in Path(path).read_text().splitlines():
+        for line in text.splitlines():
             if ":" not in line:
                 continue
             key, data = line.split(":", 1)
             numbers = data.split()
             if numbers:
-                values[key.strip()] = np.array([float(v) for v in numbers], dtype=np.float64)
+                try:
+                    values[key.strip()] = np.array([float(v) for v in numbers], dtype=np.float64)
+                except ValueError:
+                    raise ValueError(f"{source}: {key.strip()} holds non-numbers") from None
         try:
             return cls(values["P2"].reshape(3, 4), values["R0_rect"].reshape(3, 3),
                        values["Tr_velo_to_cam"].reshape(3, 4))
         except KeyError as missing:
-            raise ValueError(f"{path}: calibration lacks {missing}") from None
+            raise ValueError(f"{source}: calibration lacks {missing}") from None
 
     def to_text(self) -> str:
         """The calib file: P0..P3 (P0, P1, P3 repeat P2's intrinsics without baseline), R0_rect, Tr_velo_to_cam,

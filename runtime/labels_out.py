@@ -14,7 +14,8 @@ __all__ = ["lidar_predictions_to_objects", "write_kitti_predictions"]
 
 def lidar_predictions_to_objects(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, class_names,
                                  calib: Calibration) -> list[KittiObject]:
-    """Detections ``[M, 7]`` (LiDAR frame) -> KITTI objects with a score; boxes behind the camera are dropped."""
+    """Detections ``[M, 7]`` (LiDAR frame) -> KITTI objects with a score; boxes behind the camera are dropped.
+    ``class_names`` maps a label index to its name (a sequence or a dict)."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     if len(boxes) == 0:
         return []
@@ -40,8 +41,8 @@ def write_kitti_predictions(cloud_path, boxes, out_dir, calib_path) -> Path:
     calib = Calibration.from_file(calib_path / f"{stem}.txt" if calib_path.is_dir() else calib_path)
     array = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in boxes]).reshape(-1, 7)
     objects = lidar_predictions_to_objects(array, np.array([b.score for b in boxes]),
-                                           np.array([b.label for b in boxes]), [b.name for b in boxes] and
-                                           {b.label: b.name for b in boxes}, calib)
+                                           np.array([b.label for b in boxes]), {b.label: b.name for b in boxes},
+                                           calib)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_labels(out / f"{stem}.txt", objects)

@@ -259,18 +259,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def _kitti_labels(boxes, calib_text: str) -> str:
-    import tempfile
-
     from tadp.runtime.kitti import Calibration, format_label
     from tadp.runtime.labels_out import lidar_predictions_to_objects
 
-    with tempfile.NamedTemporaryFile("w", suffix=".txt", delete=True) as f:
-        f.write(calib_text)
-        f.flush()
-        try:
-            calib = Calibration.from_file(f.name)
-        except (ValueError, KeyError):
-            raise ApiError(422, "bad_calib", "calib must hold P2, R0_rect and Tr_velo_to_cam lines") from None
+    try:
+        calib = Calibration.from_text(calib_text)
+    except ValueError:
+        raise ApiError(422, "bad_calib", "calib must hold P2, R0_rect and Tr_velo_to_cam lines of numbers") from None
     array = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in boxes]).reshape(-1, 7)
     objects = lidar_predictions_to_objects(array, np.array([b.score for b in boxes]),
                                            np.array([b.label for b in boxes]),

@@ -137,7 +137,7 @@ def test_kitti_labels_with_a_calibration(client, frame, kitti_dir):
 @pytest.mark.parametrize("case", [
     "length not a multiple", "point_dim 3", "point_dim absurd", "bad score_threshold", "npy object dtype",
     "npy pickle", "npy declares terabytes", "npz", "unknown media type", "pcd field lists differ",
-    "pcd points != width x height", "pcd without xyz", "pcd body too short", "pcd compressed over limit",
+    "pcd points != width x height", "pcd without xyz", "pcd body too short", "pcd compressed size mismatch",
     "ply body too short", "gzip bomb", "body over the byte limit", "declared length over the limit",
     "more points than the limit", "multipart without file", "multipart npz", "truncated gzip"])
 def test_bad_input_is_refused_clearly(client, frame, case):
@@ -162,7 +162,7 @@ def test_bad_input_is_refused_clearly(client, frame, case):
         "pcd without xyz": (pcd(fields="a b c d", n=1, body=b"\0" * 16), {"Content-Type": "application/x-pcd"}, {},
                             422),
         "pcd body too short": (pcd(n=1000, body=b"\0" * 100), {"Content-Type": "application/x-pcd"}, {}, 422),
-        "pcd compressed over limit": (pcd(data="binary_compressed", n=390_000,
+        "pcd compressed size mismatch": (pcd(data="binary_compressed", n=390_000,
                                           body=struct.pack("<II", 10, 390_000 * 16 * 2) + b"\0" * 10),
                                       {"Content-Type": "application/x-pcd"}, {}, 422),
         "ply body too short": (b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\n"

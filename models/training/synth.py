@@ -134,8 +134,6 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
     def add(kind, along, across, l, w, h, yaw):
         x, y = street.to_world(along, across)
         z = street.ground_z(x, y) + h / 2
-        if kind in ("Car", "Van", "Pedestrian", "Cyclist") and abs(street.offset + across) <= street.half_width:
-            pass
         if abs(across) > street.half_width:  # on the sidewalk
             z += street.kerb
         box = np.array([x, y, z, l, w, h, yaw + street.heading])
