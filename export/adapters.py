@@ -1,4 +1,4 @@
-"""Export adapters: thin modules around a :class:`~tadp.models.Detector` that fix the graph's interface.
+"""Export adapters: thin modules around a :class:`~tadp.models.SingleStageDetector` that fix the graph's interface.
 
 The model is never modified; each adapter only calls its public stage methods."""
 
@@ -7,7 +7,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from tadp.models import Detector
+from tadp.core.stages import STAGE_OUTPUTS
+from tadp.models import SingleStageDetector
 
 __all__ = ["PredictAdapter", "StagesAdapter"]
 
@@ -15,7 +16,7 @@ __all__ = ["PredictAdapter", "StagesAdapter"]
 class PredictAdapter(nn.Module):
     """``points [N, 4] -> boxes [M, 7], scores [M], labels [M]``: the production graph."""
 
-    def __init__(self, model: Detector):
+    def __init__(self, model: SingleStageDetector):
         super().__init__()
         self.model = model
 
@@ -24,12 +25,12 @@ class PredictAdapter(nn.Module):
 
 
 class StagesAdapter(nn.Module):
-    """The production outputs followed by every stage's tensor (``runtime.contract.STAGE_OUTPUTS``), so the
+    """The production outputs followed by every stage's tensor (``tadp.core.stages.STAGE_OUTPUTS``), so the
     parity check can localise a difference: up to the head maps, then the box, score and label of every anchor
     (no selection, so near-equal scores cannot reorder anything). Models without an IoU branch output an empty
     ``iou_maps``."""
 
-    def __init__(self, model: Detector):
+    def __init__(self, model: SingleStageDetector):
         super().__init__()
         self.model = model
 
@@ -43,5 +44,7 @@ class StagesAdapter(nn.Module):
         detections = model.decode(maps)
         every = model.decode_all(maps)
         iou = maps.iou if maps.iou is not None else maps.cls_probs.new_zeros(0)
-        return (detections.boxes, detections.scores, detections.labels, features, coords, bev, neck,
-                maps.cls_probs, maps.box, maps.dir, iou, every.boxes, every.scores, every.labels)
+        by_name = {"voxel_features": features, "voxel_coords": coords, "bev_map": bev, "neck_features": neck,
+                   "cls_probs": maps.cls_probs, "box_maps": maps.box, "dir_maps": maps.dir, "iou_maps": iou,
+                   "anchor_boxes": every.boxes, "anchor_scores": every.scores, "anchor_labels": every.labels}
+        return (detections.boxes, detections.scores, detections.labels, *(by_name[n] for n in STAGE_OUTPUTS))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import collections
 import hashlib
 import json
+import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,8 +16,10 @@ import onnx
 import torch
 
 import tadp
-from tadp.models import Detector
-from tadp.runtime.contract import OUTPUTS, STAGE_OUTPUTS
+from tadp.core.stages import STAGE_OUTPUTS
+from tadp.models import SingleStageDetector
+from tadp.models.build import describe_weights
+from tadp.runtime.contract import OUTPUTS
 
 from .adapters import PredictAdapter, StagesAdapter
 
@@ -64,6 +68,20 @@ def _translation_table() -> dict:
     return {torch.ops.aten.floor_divide.default: floor_divide_non_negative}
 
 
+class _ExporterNoise(logging.Filter):
+    """Drops two notices that say nothing about our graph and would bury the export summary and any real warning:
+    onnx_ir's, once per empty-list attribute (``axes=[]`` and the like), that its type is ambiguous and taken as
+    INTS (which every such attribute of ours is); and the exporter's that torchvision's ops are not registered
+    (the project does not use torchvision)."""
+
+    NOTICES = ("Attribute type is ambiguous", "torchvision is not installed")
+    LOGGERS = ("onnx_ir._convenience", "torch.onnx._internal.exporter._registration")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not any(notice in message for notice in self.NOTICES)
+
+
 def _simplify(model: onnx.ModelProto) -> tuple[onnx.ModelProto, str]:
     try:
         import onnxsim
@@ -107,18 +125,14 @@ def _uniform_initializers_to_ops(model: onnx.ModelProto, min_elements: int = 409
     return len(nodes) // 2
 
 
-def _metadata(model: Detector, checkpoint: str | Path | None, seed: int) -> dict[str, str]:
+def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: int) -> dict[str, str]:
     import onnxruntime
     import onnxsim
 
     config = model.config
     post = config.post
-    if checkpoint is not None:
-        weights = f"trained checkpoint {Path(checkpoint).name}"
-        sha = file_sha256(checkpoint)
-    else:
-        weights = f"fixed-seed initialisation (seed {seed}); NOT TRAINED"
-        sha = ""
+    weights = describe_weights(checkpoint, seed)
+    sha = file_sha256(checkpoint) if checkpoint is not None else ""
     return {
         "tadp.preset": config.name,
         "tadp.config": config.to_json(),
@@ -139,7 +153,7 @@ def _metadata(model: Detector, checkpoint: str | Path | None, seed: int) -> dict
     }
 
 
-def export_onnx(model: Detector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
+def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
                 checkpoint: str | Path | None = None, seed: int = 0, stages: bool = False,
                 simplify: bool = True) -> ExportReport:
     """Export ``model`` to ``path``.
@@ -154,11 +168,20 @@ def export_onnx(model: Detector, path: str | Path, example_points: np.ndarray | 
     adapter = (StagesAdapter(model) if stages else PredictAdapter(model)).eval()
     output_names = [o.name for o in OUTPUTS] + (list(STAGE_OUTPUTS) if stages else [])
     points = torch.as_tensor(np.asarray(example_points, dtype=np.float32))
-    with torch.no_grad():
-        program = torch.onnx.export(
-            adapter, (points,), dynamo=True, opset_version=OPSET, input_names=["points"],
-            output_names=output_names, dynamic_shapes=({0: torch.export.Dim("num_points", min=0)},),
-            custom_translation_table=_translation_table(), verbose=False)
+    noise, loggers = _ExporterNoise(), [logging.getLogger(name) for name in _ExporterNoise.LOGGERS]
+    for logger in loggers:
+        logger.addFilter(noise)
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            # torch's own pytree deprecation, raised inside the exporter, not by anything we call.
+            warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+            program = torch.onnx.export(
+                adapter, (points,), dynamo=True, opset_version=OPSET, input_names=["points"],
+                output_names=output_names, dynamic_shapes=({0: torch.export.Dim("num_points", min=0)},),
+                custom_translation_table=_translation_table(), verbose=False)
+    finally:
+        for logger in loggers:
+            logger.removeFilter(noise)
     onnx_model = program.model_proto
     simplifier = "none"
     if simplify:

@@ -5,7 +5,7 @@
    (voxels and their coordinates, BEV map, neck features, head maps, and the decoded box, score and label of
    every anchor, before any selection): integer tensors must be identical, float tensors within ``tolerance``
    (max abs, or max abs relative to the tensor's peak where values are large).
-3. The production file's own outputs against ``Detector.predict``, before and after NMS, matched one to one:
+3. The production file's own outputs against ``SingleStageDetector.predict``, before and after NMS, matched one to one:
    BEV IoU >= 0.999, |score difference| <= 1e-4, same label.
 
 Clouds: the real KITTI frames (export with one, validate on all) and clouds of other sizes and shapes: empty,
@@ -21,15 +21,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 import torch
 
-from tadp.models import Detector, build_model
+from tadp.core.geometry import bev_iou
+from tadp.core.nms import rotated_nms
+from tadp.core.stages import STAGE_OUTPUTS, stage_of_output
+from tadp.models import SingleStageDetector, build_model
 from tadp.models.config import DetectorConfig
-from tadp.runtime.contract import OUTPUTS, STAGE_OUTPUTS, check_contract
-from tadp.runtime.geometry import bev_iou
+from tadp.runtime.contract import OUTPUTS, check_contract
 from tadp.runtime.metadata import ModelMetadata
-from tadp.runtime.nms import rotated_nms
+from tadp.runtime.session import create_session
 
 from .adapters import StagesAdapter
 from .onnx_export import export_onnx, file_sha256
@@ -41,12 +42,16 @@ INTEGER_STAGES = {"voxel_coords", "anchor_labels"}
 
 @dataclass
 class StageResult:
+    """One compared tensor; ``stage`` is its row in :data:`tadp.core.stages.STAGES` ("output" for the
+    production file's boxes)."""
+
     name: str
     ok: bool
     shape: tuple
     max_abs: float = 0.0
     max_rel: float = 0.0
     note: str = ""
+    stage: str = "output"
 
 
 @dataclass
@@ -121,7 +126,7 @@ def robustness_clouds(frame: np.ndarray, rng: np.random.Generator) -> dict[str, 
     }
 
 
-def model_for_onnx(meta: ModelMetadata, checkpoint: str | Path | None) -> Detector:
+def model_for_onnx(meta: ModelMetadata, checkpoint: str | Path | None) -> SingleStageDetector:
     """The PyTorch model the file was exported from: its config, and the checkpoint whose sha256 it records."""
     config = DetectorConfig.from_dict(meta.config)
     if meta.checkpoint_sha256:
@@ -167,9 +172,7 @@ def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels) -> tu
 def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint: str | Path | None = None,
                tolerance: float = 1e-4, threads: int = 2, workdir: str | Path | None = None) -> ParityReport:
     onnx_path = Path(onnx_path)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    session = ort.InferenceSession(str(onnx_path), options, providers=["CPUExecutionProvider"])
+    session = create_session(onnx_path, threads)
     check_contract(session)  # raises ContractError before any number is compared
     meta = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
     model = model_for_onnx(meta, checkpoint)
@@ -178,7 +181,7 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         stages_path = Path(tmp) / "stages.onnx"
         export_onnx(model, stages_path, next(iter(clouds.values())), stages=True)
-        stages = ort.InferenceSession(str(stages_path), options, providers=["CPUExecutionProvider"])
+        stages = create_session(stages_path, threads)
         results = []
         for cloud_name, points in clouds.items():
             points = np.ascontiguousarray(points, dtype=np.float32)
@@ -187,8 +190,10 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
             with torch.no_grad():
                 expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
             for name, g, e in zip(names, got, expected):
-                result.stages.append(_compare(name, g, e, tolerance))
-            # The production file against Detector.predict: the same boxes, matched one to one (near-equal
+                compared = _compare(name, g, e, tolerance)
+                compared.stage = stage_of_output(name)
+                result.stages.append(compared)
+            # The production file against SingleStageDetector.predict: the same boxes, matched one to one (near-equal
             # scores may swap places), before NMS and after it.
             prod = session.run(None, {"points": points})
             with torch.no_grad():

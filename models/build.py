@@ -1,4 +1,4 @@
-"""``build_model``: a preset (or config) and an optional checkpoint to a ready :class:`Detector`."""
+"""``build_model``: a preset (or config) and an optional checkpoint to a ready :class:`SingleStageDetector`."""
 
 from __future__ import annotations
 
@@ -8,21 +8,26 @@ import torch
 
 from .anchors import anchors_per_location, generate_anchors
 from .config import DetectorConfig, SecondNeckConfig, TADHConfig, preset
-from .detector import Detector
+from .detector import SingleStageDetector
 from .heads import TADH, AnchorHeadSingle
 from .second_neck import BaseBEVBackbone
 from .sparse_backbone import VoxelBackBone8x
 from .tadp_neck import TADPNeck
 from .voxelizer import Voxelizer
 
-__all__ = ["build_model", "load_checkpoint", "CheckpointError"]
+__all__ = ["build_model", "load_checkpoint", "CheckpointError", "default_checkpoint", "describe_weights",
+           "CHECKPOINTS_DIR"]
+
+# The shipped weights: checkpoints/<preset>.safetensors in the working directory, else beside the package.
+CHECKPOINTS_DIR = "checkpoints"
 
 
 class CheckpointError(ValueError):
     """A checkpoint that does not fit the model: missing or unexpected keys, or shapes that differ."""
 
 
-def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = None, seed: int = 0) -> Detector:
+def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = None,
+                seed: int = 0) -> SingleStageDetector:
     """Build a detector from a preset name (``tadp_kitti_car``, ``second_kitti_car``, ``second_tadh_kitti_car``,
     ``tiny``) or a :class:`DetectorConfig`. Without a checkpoint the weights are a fixed-seed initialisation.
     Returned in eval mode."""
@@ -46,10 +51,28 @@ def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = No
         else:
             head = AnchorHeadSingle(neck.out_channels, num_anchors, num_classes, bins)
         anchors = generate_anchors(config.anchors, config.voxel.point_range, config.bev_shape)
-        model = Detector(config, voxelizer, backbone_3d, neck, head, anchors)
+        model = SingleStageDetector(config, voxelizer, backbone_3d, neck, head, anchors)
     if checkpoint is not None:
         load_checkpoint(model, checkpoint)
     return model.eval()
+
+
+def default_checkpoint(preset_name: str) -> Path | None:
+    """The shipped checkpoint of a preset, or None: ``checkpoints/<preset>.safetensors`` in the working directory,
+    else in the project checkout this package is installed from. Every command uses this one default (export,
+    the torch backend of detect, parity, bench)."""
+    for root in (Path.cwd(), Path(__file__).resolve().parents[1]):
+        path = root / CHECKPOINTS_DIR / f"{preset_name}.safetensors"
+        if path.exists():
+            return path
+    return None
+
+
+def describe_weights(checkpoint: str | Path | None, seed: int = 0) -> str:
+    """Which weights a model has, as the ONNX metadata and ``tadp detect``'s JSON say it."""
+    if checkpoint is not None:
+        return f"trained checkpoint {Path(checkpoint).name}"
+    return f"fixed-seed initialisation (seed {seed}); NOT TRAINED"
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -68,7 +91,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return data
 
 
-def load_checkpoint(model: Detector, checkpoint: str | Path | dict[str, torch.Tensor]) -> None:
+def load_checkpoint(model: SingleStageDetector, checkpoint: str | Path | dict[str, torch.Tensor]) -> None:
     """Load weights strictly; raises :class:`CheckpointError` naming what does not fit.
 
     Keys follow OpenPCDet (``backbone_3d.*``, ``backbone_2d.*``, ``dense_head.*``); spconv 1.x weight layouts

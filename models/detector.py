@@ -14,11 +14,11 @@ from .ops import sparse as spconv
 from .sparse_backbone import VoxelBackBone8x, height_compression
 from .voxelizer import Voxelizer
 
-__all__ = ["Detector", "Detections"]
+__all__ = ["SingleStageDetector", "RawDetections"]
 
 
 @dataclass
-class Detections:
+class RawDetections:
     """Decoded boxes of one cloud, before NMS.
 
     Attributes:
@@ -32,7 +32,7 @@ class Detections:
     labels: torch.Tensor
 
 
-class Detector(nn.Module):
+class SingleStageDetector(nn.Module):
     """Plain composition of built parts (see :func:`tadp.models.build_model` for the presets).
 
     ``forward(clouds)`` is the training forward and returns the raw :class:`HeadMaps`; ``predict(points)`` is the
@@ -88,7 +88,7 @@ class Detector(nn.Module):
         indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
         return self.head(*self.neck(self.bev_map(features, indices, 1)))
 
-    def decode_all(self, maps: HeadMaps) -> Detections:
+    def decode_all(self, maps: HeadMaps) -> RawDetections:
         """Head maps of batch 1 -> a box, final score and label for every anchor, in anchor order.
 
         The final score is the best class probability, IoU-rectified (CIA-SSD) when the head predicts IoU."""
@@ -105,16 +105,16 @@ class Detector(nn.Module):
         boxes = decode_boxes(per_anchor(maps.box, 7), self.anchors)
         direction = per_anchor(maps.dir, post.num_dir_bins).argmax(dim=1)
         yaw = apply_direction(boxes[:, 6], direction, post.num_dir_bins, post.dir_offset, post.dir_limit_offset)
-        return Detections(torch.cat([boxes[:, :6], yaw[:, None]], dim=1), scores, labels)
+        return RawDetections(torch.cat([boxes[:, :6], yaw[:, None]], dim=1), scores, labels)
 
-    def decode(self, maps: HeadMaps) -> Detections:
+    def decode(self, maps: HeadMaps) -> RawDetections:
         """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first."""
         post = self.config.post
         every = self.decode_all(maps)
         top_scores, top = torch.topk(every.scores, min(post.pre_nms_top_k, every.scores.shape[0]))
         keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
         top = top.index_select(0, keep)
-        return Detections(every.boxes.index_select(0, top), top_scores.index_select(0, keep),
+        return RawDetections(every.boxes.index_select(0, top), top_scores.index_select(0, keep),
                           every.labels.index_select(0, top))
 
     def predict(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -8,7 +8,9 @@ from dataclasses import dataclass
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from .detector import Detector
+from tadp.core.stages import STAGES
+
+from .detector import SingleStageDetector
 
 __all__ = ["StageCost", "stage_costs", "sparse_pair_flops"]
 
@@ -40,7 +42,7 @@ def _params(module) -> int:
 
 
 @torch.no_grad()
-def stage_costs(model: Detector, points: torch.Tensor) -> list[StageCost]:
+def stage_costs(model: SingleStageDetector, points: torch.Tensor) -> list[StageCost]:
     """FLOPs and median time of each stage on ``points [N, 4]`` (one untimed warm-up pass first).
 
     The sparse backbone's FLOPs are those executed by the gather-GEMMs, missing neighbours (zero rows)
@@ -53,17 +55,15 @@ def stage_costs(model: Detector, points: torch.Tensor) -> list[StageCost]:
     (neck, geometric), f_neck, t_neck = _count(lambda: model.neck(bev))
     maps, f_head, t_head = _count(lambda: model.head(neck, geometric))
     _, f_dec, t_dec = _count(lambda: model.decode(maps))
-    return [
-        StageCost("voxelizer", _params(model.voxelizer), f_vox, t_vox),
-        StageCost("sparse backbone", _params(model.backbone_3d), f_bb, t_bb),
-        StageCost("neck", _params(model.backbone_2d), f_neck, t_neck),
-        StageCost("head", _params(model.dense_head), f_head, t_head),
-        StageCost("decode", 0, f_dec, t_dec),
-    ]
+    measured = {"voxelize": (f_vox, t_vox), "sparse backbone": (f_bb, t_bb), "neck": (f_neck, t_neck),
+                "head": (f_head, t_head), "decode": (f_dec, t_dec)}
+    # Eager PyTorch builds the index maps inside the sparse backbone's modules: they are timed with it.
+    return [StageCost(stage.name, _params(getattr(model, stage.module)) if stage.module else 0, *measured[stage.name])
+            for stage in STAGES if stage.name in measured]
 
 
 @torch.no_grad()
-def sparse_pair_flops(model: Detector, points: torch.Tensor) -> int:
+def sparse_pair_flops(model: SingleStageDetector, points: torch.Tensor) -> int:
     """FLOPs of the sparse backbone counting only real (input, output, tap) pairs, as spconv executes them."""
     from .ops.sparse.conv import _SparseConv3d
 

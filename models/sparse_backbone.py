@@ -10,7 +10,7 @@ from torch import nn
 from .config import SparseBackboneConfig
 from .ops import sparse as spconv
 
-__all__ = ["VoxelBackBone8x", "height_compression"]
+__all__ = ["VoxelBackBone8x", "height_compression", "sparse_shape"]
 
 
 def _block(in_channels, out_channels, kernel_size, indice_key, stride=1, padding=0, kind="subm"):
@@ -21,6 +21,11 @@ def _block(in_channels, out_channels, kernel_size, indice_key, stride=1, padding
         conv = spconv.SparseConv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding,
                                    bias=False, indice_key=indice_key)
     return spconv.SparseSequential(conv, nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01), nn.ReLU())
+
+
+def sparse_shape(grid_size: tuple[int, int, int]) -> list[int]:
+    """Voxel grid ``(x, y, z)`` cells -> the sparse tensor's spatial shape ``[z + 1, y, x]``, as in OpenPCDet."""
+    return [grid_size[2] + 1, grid_size[1], grid_size[0]]
 
 
 class VoxelBackBone8x(spconv.SparseModule):
@@ -37,7 +42,7 @@ class VoxelBackBone8x(spconv.SparseModule):
     def __init__(self, config: SparseBackboneConfig, in_channels: int, grid_size: tuple[int, int, int]):
         super().__init__()
         c1, c2, c3, c4 = config.channels
-        self.sparse_shape = [grid_size[2] + 1, grid_size[1], grid_size[0]]
+        self.sparse_shape = sparse_shape(grid_size)
         bn = partial(nn.BatchNorm1d, eps=1e-3, momentum=0.01)
         self.conv_input = spconv.SparseSequential(
             spconv.SubMConv3d(in_channels, c1, 3, padding=1, bias=False, indice_key="subm1"), bn(c1), nn.ReLU())

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from tadp.core.stages import STAGE_OUTPUTS
+
 __all__ = ["TensorSpec", "INPUTS", "OUTPUTS", "STAGE_OUTPUTS", "ContractError", "check_contract"]
 
 
@@ -25,9 +27,6 @@ OUTPUTS = (
     TensorSpec("scores", "tensor(float)", ("num_detections",)),
     TensorSpec("labels", "tensor(int64)", ("num_detections",)),
 )
-# Extra outputs of the stage-by-stage debug export, in order, after the three above.
-STAGE_OUTPUTS = ("voxel_features", "voxel_coords", "bev_map", "neck_features", "cls_probs", "box_maps", "dir_maps",
-                 "iou_maps", "anchor_boxes", "anchor_scores", "anchor_labels")
 
 
 class ContractError(ValueError):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from tadp.core.pipeline import PostProcessing
+
 __all__ = ["ModelMetadata"]
 
 
@@ -23,6 +25,10 @@ class ModelMetadata:
     versions: dict
     config: dict
     raw: dict
+
+    @property
+    def post(self) -> PostProcessing:
+        return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections)
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":

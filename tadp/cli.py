@@ -9,7 +9,7 @@ from tadp import __version__
 
 
 def _bench_ops(args: argparse.Namespace) -> int:
-    from tadp.export.op_benchmark import main
+    from tadp.bench.ops import main
 
     return main(args)
 
@@ -24,9 +24,9 @@ def _default_frame() -> str | None:
 
 
 def _info(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
+    from tadp.core.cloud_formats import read_cloud
     from tadp.models import build_model
     from tadp.models.info import sparse_pair_flops, stage_costs
 
@@ -35,7 +35,7 @@ def _info(args: argparse.Namespace) -> int:
         raise SystemExit("tadp info: give --frame FILE.bin (or set TADP_KITTI_DIR to the KITTI folder)")
     torch.set_num_threads(args.threads)
     model = build_model(args.preset, args.checkpoint)
-    points = torch.from_numpy(np.fromfile(frame, dtype=np.float32).reshape(-1, 4))
+    points = torch.from_numpy(read_cloud(frame))
     costs = stage_costs(model, points)
     total_params = sum(c.parameters for c in costs)
     print(f"{args.preset}: {total_params:,} parameters; frame {frame} ({len(points)} points), "
@@ -69,14 +69,14 @@ def _train(args: argparse.Namespace) -> int:
 
 
 DEFAULT_PRESET = "tadp_lite_kitti_car"
-CHECKPOINTS = "checkpoints"
+DEFAULT_ONNX = f"artifacts/{DEFAULT_PRESET}.onnx"
 
 
 def _default_checkpoint(preset: str) -> str | None:
-    from pathlib import Path
+    from tadp.models.build import default_checkpoint
 
-    path = Path(CHECKPOINTS) / f"{preset}.safetensors"
-    return str(path) if path.exists() else None
+    path = default_checkpoint(preset)
+    return str(path) if path is not None else None
 
 
 def _kitti_frames() -> list[str]:
@@ -90,10 +90,10 @@ def _kitti_frames() -> list[str]:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from tadp.core.kitti import fov_mask
     from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
     from tadp.models.training.synth import KITTI_CALIBRATION, generate_frame
-    from tadp.runtime.kitti import fov_mask
 
     checkpoint = args.checkpoint if args.checkpoint != "none" else None
     if args.checkpoint is None:
@@ -114,26 +114,24 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _parity(args: argparse.Namespace) -> int:
-    import json
     from pathlib import Path
 
     import numpy as np
-    import onnxruntime as ort
 
+    from tadp.core.cloud_formats import read_cloud
     from tadp.export.parity import robustness_clouds, run_parity
-    from tadp.runtime.kitti import read_points
     from tadp.runtime.metadata import ModelMetadata
+    from tadp.runtime.session import create_session
 
     frames = args.frames or _kitti_frames()
     if not frames:
         raise SystemExit("tadp parity: no frames: pass --frames FILE.bin ... or set TADP_KITTI_DIR")
-    clouds = {Path(f).stem: read_points(f) for f in frames}
+    clouds = {Path(f).stem: read_cloud(f) for f in frames}
     if not args.no_robustness:
         clouds |= robustness_clouds(next(iter(clouds.values())), np.random.default_rng(0))
     checkpoint = args.checkpoint
     if checkpoint is None:
-        meta = ModelMetadata.from_props(ort.InferenceSession(
-            args.onnx, providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map)
+        meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
         checkpoint = _default_checkpoint(meta.preset) if meta.checkpoint_sha256 else None
     report = run_parity(args.onnx, clouds, checkpoint=checkpoint, tolerance=args.tolerance, threads=args.threads)
     print(report.summary())
@@ -144,7 +142,7 @@ def _parity(args: argparse.Namespace) -> int:
 
 
 def _detect(args: argparse.Namespace) -> int:
-    from tadp.runtime.cli_detect import main
+    from tadp.cli_detect import main
 
     return main(args)
 
@@ -153,13 +151,12 @@ def _eval(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from tadp.runtime.evaluation import evaluate_folders, format_table
+    from tadp.core.evaluation import FrameAnnotations, evaluate_folders, format_table, recall_summary
+    from tadp.core.kitti import read_labels
 
     classes = tuple(args.classes.split(","))
     results = evaluate_folders(args.gt, args.pred, classes)
     print(format_table(results))
-    from tadp.runtime.evaluation import FrameAnnotations, recall_summary
-    from tadp.runtime.kitti import read_labels
 
     labels = Path(args.gt) / "label_2" if (Path(args.gt) / "label_2").is_dir() else Path(args.gt)
     frames = sorted(p.stem for p in labels.glob("*.txt"))
@@ -175,24 +172,62 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _serve(args: argparse.Namespace) -> int:
-    import os
+class _Refusal(Exception):
+    """A start-up fault said in one line (what and where); ``tadp serve`` exits 2 with it."""
+
+
+def _load_for_serving(settings, explicit_path: bool):
+    """The checked Detector for ``settings.model_path``, or a :class:`_Refusal` that says what is wrong."""
     from pathlib import Path
 
-    import uvicorn
+    from tadp.runtime.contract import ContractError
+    from tadp.runtime.detector import Detector
 
-    from tadp.service.app import create_app
+    path = Path(settings.model_path)
+    if not path.exists():
+        if explicit_path or settings.model_path != DEFAULT_ONNX:
+            raise _Refusal(f"no such file: {path}; make one with `make export` or `tadp export --preset NAME "
+                           f"--out {path}`")
+        print(f"{path} is missing: exporting {DEFAULT_PRESET} first (make export)", file=sys.stderr)
+        _export(argparse.Namespace(preset=DEFAULT_PRESET, checkpoint=None, out=str(path)))
+    if path.is_dir():
+        raise _Refusal(f"{path} is a folder, not an ONNX file")
+    try:
+        return Detector(path, threads=settings.threads)
+    except ContractError as error:
+        raise _Refusal(f"{path} is not a tadp detector: its interface breaks the contract ({error})") from error
+    except OSError as error:
+        raise _Refusal(f"cannot read {path}: {error.strerror or error}") from error
+    except Exception as error:  # onnxruntime's own errors (InvalidProtobuf, Fail, ...) and metadata errors
+        first_line = (str(error).strip().splitlines() or [""])[0][:300]
+        raise _Refusal(f"cannot load {path} as an ONNX model ({type(error).__name__}: {first_line})") from error
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+    import os
+
     from tadp.service.settings import Settings
 
     overrides = {k: v for k, v in (("model_path", args.onnx), ("host", args.host), ("port", args.port),
                                    ("threads", args.threads)) if v is not None}
-    settings = Settings(**overrides)
-    if not Path(settings.model_path).exists():
-        preset = Path(settings.model_path).stem
-        print(f"{settings.model_path} is missing: exporting {preset} first")
-        _export(argparse.Namespace(preset=preset, checkpoint=None, out=settings.model_path))
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port,
-                timeout_graceful_shutdown=settings.graceful_shutdown_s, log_level=os.environ.get("TADP_LOG", "info"))
+    try:
+        settings = Settings(**overrides)
+        detector = _load_for_serving(settings, explicit_path=args.onnx is not None)
+    except (_Refusal, ValueError) as error:  # pydantic's ValidationError is a ValueError
+        if args.debug:
+            raise
+        message = str(error) if isinstance(error, _Refusal) else "invalid setting: " + " ".join(str(error).split())
+        print(f"tadp serve: {message}", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from tadp.service.app import create_app
+
+    level = "debug" if args.debug else os.environ.get("TADP_LOG", "info")
+    logging.basicConfig(level=level.upper(), format="%(levelname)s %(name)s: %(message)s")
+    uvicorn.run(create_app(settings, detector), host=settings.host, port=settings.port,
+                timeout_graceful_shutdown=settings.graceful_shutdown_s, log_level=level)
     return 0
 
 
@@ -200,14 +235,14 @@ def _bench(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from tadp.export.benchmark import run_benchmark, to_markdown
-    from tadp.runtime.kitti import read_points
+    from tadp.bench.run import run_benchmark, to_markdown
+    from tadp.core.cloud_formats import read_cloud
 
     paths = _kitti_frames()
     if not paths:
         raise SystemExit("tadp bench: needs the KITTI frames (set TADP_KITTI_DIR)")
     wanted = ["000008", "000001"] if args.quick else [Path(p).stem for p in paths]
-    frames = {f"KITTI {Path(p).stem}": read_points(p) for p in paths if Path(p).stem in wanted}
+    frames = {f"KITTI {Path(p).stem}": read_cloud(p) for p in paths if Path(p).stem in wanted}
     preset = "tiny" if args.quick else args.preset
     checkpoint = None if args.quick else (args.checkpoint or _default_checkpoint(preset))
     report = run_benchmark(preset, checkpoint, frames, threads=args.threads, repeat=1 if args.quick else args.repeat,
@@ -223,6 +258,9 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tadp.core.cloud_formats import FORMATS
+
+    suffixes = ", ".join(s for f in FORMATS for s in f.suffixes)
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -244,13 +282,13 @@ def build_parser() -> argparse.ArgumentParser:
     export = commands.add_parser("export", help="write the standard-operator ONNX file of a preset")
     export.add_argument("--preset", default=DEFAULT_PRESET)
     export.add_argument("--checkpoint", default=None,
-                        help=f"weights (default: {CHECKPOINTS}/<preset>.safetensors if present; 'none' for the "
-                             f"fixed-seed initialisation)")
+                        help="weights (default: checkpoints/<preset>.safetensors if present; 'none' for the "
+                             "fixed-seed initialisation)")
     export.add_argument("--out", default=None, help="default: artifacts/<preset>.onnx")
     export.set_defaults(run=_export)
 
     parity = commands.add_parser("parity", help="prove the ONNX file computes what the PyTorch model computes")
-    parity.add_argument("--onnx", default=f"artifacts/{DEFAULT_PRESET}.onnx")
+    parity.add_argument("--onnx", default=DEFAULT_ONNX)
     parity.add_argument("--checkpoint", default=None, help="the checkpoint the file was exported from")
     parity.add_argument("--frames", nargs="*", default=None, help="KITTI .bin files (default: $TADP_KITTI_DIR)")
     parity.add_argument("--no-robustness", action="store_true", help="skip the empty / NaN / over-cap clouds")
@@ -259,12 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
     parity.add_argument("--report", default=None, help="write the JSON report here")
     parity.set_defaults(run=_parity)
 
-    detect = commands.add_parser("detect", help="detect cars in point clouds (.bin, .npy, .pcd, .ply)")
-    detect.add_argument("files", nargs="+")
-    detect.add_argument("--onnx", default=f"artifacts/{DEFAULT_PRESET}.onnx")
+    detect = commands.add_parser("detect", help=f"detect objects in point clouds ({suffixes})")
+    detect.add_argument("files", nargs="+", help="; ".join(f"{', '.join(f.suffixes)}: {f.doc}" for f in FORMATS))
+    detect.add_argument("--onnx", default=DEFAULT_ONNX)
     detect.add_argument("--backend", choices=["onnx", "torch"], default="onnx")
     detect.add_argument("--preset", default=DEFAULT_PRESET, help="torch backend: the preset")
-    detect.add_argument("--checkpoint", default=None, help="torch backend: weights")
+    detect.add_argument("--checkpoint", default=None,
+                        help="torch backend: weights (default: checkpoints/<preset>.safetensors, as tadp export)")
     detect.add_argument("--threads", type=int, default=None)
     detect.add_argument("--score-threshold", type=float, default=None)
     detect.add_argument("--nms-iou", type=float, default=None)
@@ -284,10 +323,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.set_defaults(run=_eval)
 
     serve = commands.add_parser("serve", help="serve POST /detect over HTTP (settings also from TADP_* env vars)")
-    serve.add_argument("--onnx", default=None, help=f"default: artifacts/{DEFAULT_PRESET}.onnx (exported if missing)")
+    serve.add_argument("--onnx", default=None, help=f"default: {DEFAULT_ONNX} (exported first if missing)")
     serve.add_argument("--host", default=None, help="default 127.0.0.1")
     serve.add_argument("--port", type=int, default=None, help="default 8000")
     serve.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default 2)")
+    serve.add_argument("--debug", action="store_true", help="debug logging, and a traceback for start-up faults")
     serve.set_defaults(run=_serve)
 
     bench = commands.add_parser("bench", help="onnxruntime vs PyTorch vs spconv, per stage, on the real frames")

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tadp.export.benchmark import STAGES, run_benchmark, to_markdown
-from conftest import load_frame
+from tadp.bench.run import run_benchmark, to_markdown
+from tadp.core.stages import STAGE_NAMES as STAGES
+from support import load_frame
 
 
 def test_quick_benchmark(kitti_dir):

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from tadp.runtime.evaluation import FrameAnnotations, evaluate, evaluate_folders, format_table
-from tadp.runtime.kitti import KittiObject, read_labels, write_labels
-from conftest import FRAMES
+from tadp.core.evaluation import FrameAnnotations, evaluate, evaluate_folders, format_table
+from tadp.core.kitti import KittiObject, read_labels, write_labels
+from support import FRAMES
 
 
 def car(x, z, score=None, name="Car", ry=0.0, height_px=60.0, occluded=0, truncated=0.0, bbox=None):
@@ -49,7 +49,7 @@ def test_one_false_positive_above_every_true_positive():
     dt[0].append(car(-8.0, 40.0, score=0.99))  # matches nothing
     result = evaluate(frames(*gt), frames(*dt))
     # Thresholds: the devkit keeps tp scores at recalls 1/50, 2/50, ... as it walks; compute its samples by hand.
-    recalls, current, kept = [], 0.0, []
+    current, kept = 0.0, []
     for i in range(50):
         left, right = (i + 1) / 50, (i + 2) / 50 if i < 49 else (i + 1) / 50
         if (right - current) < (current - left) and i < 49:
@@ -165,7 +165,7 @@ def test_validation_split_size_runs_under_a_minute():
 
 
 def test_recall_summary_counts():
-    from tadp.runtime.evaluation import recall_summary
+    from tadp.core.evaluation import recall_summary
 
     gt = frames([car(2.0, 20.0), car(-8.0, 40.0), car(5.0, 30.0, name="Van")])
     dt = frames([car(2.0, 20.0, score=0.9), car(2.1, 20.0, score=0.8), car(5.0, 30.0, score=0.7),

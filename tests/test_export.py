@@ -18,7 +18,7 @@ from tadp.export.parity import robustness_clouds, run_parity
 from tadp.models import build_model
 from tadp.runtime.contract import ContractError, check_contract
 from tadp.runtime.detector import Detector, InputError
-from conftest import FRAMES, load_frame
+from support import FRAMES, load_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "checkpoints" / "tadp_lite_kitti_car.safetensors"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tadp.runtime.geometry import bev_iou, bev_iou_pairs, iou_3d, iou_3d_pairs, polygon_overlap_pairs
+from tadp.core.geometry import bev_iou, bev_iou_pairs, iou_3d, iou_3d_pairs, polygon_overlap_pairs
 
 
 def box(x=0.0, y=0.0, z=0.0, l=4.0, w=2.0, h=1.5, yaw=0.0):

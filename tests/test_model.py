@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from tadp.models import CheckpointError, build_model, preset
-from conftest import FRAMES, load_frame
+from support import FRAMES, load_frame
 
 PRESET_NAMES = ["tiny", "second_kitti_car", "second_tadh_kitti_car", "tadp_kitti_car"]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tadp.runtime.geometry import bev_iou
-from tadp.runtime.nms import rotated_nms
+from tadp.core.geometry import bev_iou
+from tadp.core.nms import rotated_nms
 
 
 def expected_fn(boxes, scores, threshold, limit=None):

@@ -12,9 +12,8 @@ import torch
 
 from tadp.models.ops import sparse as sp
 from tadp.models.ops.deform_conv import DeformConv2d
-from conftest import load_frame, voxel_indices
-
-SHAPE = [41, 1600, 1408]
+from support import KITTI_SHAPE as SHAPE
+from support import load_frame, voxel_indices
 
 
 def export(module, args, dynamic_shapes, path, input_names):

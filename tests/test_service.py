@@ -21,7 +21,8 @@ from fastapi.testclient import TestClient
 
 from tadp.service.app import create_app
 from tadp.service.settings import Settings
-from conftest import load_frame
+from cloud_samples import lzf_literals, pcd_header
+from support import load_frame
 
 OCTET = {"Content-Type": "application/octet-stream"}
 
@@ -58,21 +59,7 @@ def assert_error(response, status, code=None):
 
 def pcd(fields="x y z intensity", size="4 4 4 4", type_="F F F F", count="1 1 1 1", width=None, points=None,
         data="binary", body=b"", n=0):
-    width = n if width is None else width
-    points = n if points is None else points
-    header = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\n"
-              f"WIDTH {width}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n")
-    return header.encode() + body
-
-
-def lzf_literals(raw: bytes) -> bytes:
-    """LZF stream made of literal runs only (valid input for any LZF decoder)."""
-    out = bytearray()
-    for i in range(0, len(raw), 32):
-        chunk = raw[i:i + 32]
-        out.append(len(chunk) - 1)
-        out += chunk
-    return bytes(out)
+    return pcd_header(fields, size, type_, count, width, points, data, n) + body
 
 
 def test_health_ready_model_metrics_and_openapi(client):

@@ -8,9 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from tadp.models.ops import sparse as ours
-from conftest import load_frame, voxel_indices
+from support import KITTI_SHAPE, load_frame, voxel_indices
 
-KITTI_SHAPE = [41, 1600, 1408]  # (D, H, W) of VoxelBackBone8x's input: 40 z-cells plus one
 
 
 @pytest.fixture(autouse=True)

@@ -10,10 +10,10 @@ import torch
 
 from tadp.models.training.dataset import KittiDataset, augment
 from tadp.models.training.losses import focal_loss, iou_loss, sine_difference, smooth_l1
-from tadp.models.training.synth import KITTI_CALIBRATION, generate_frame, write_dataset
+from tadp.models.training.synth import generate_frame, write_dataset
 from tadp.models.training.targets import assign_targets, direction_targets
-from tadp.runtime.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels
-from conftest import FRAMES, load_frame
+from tadp.core.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels
+from support import FRAMES, load_frame
 
 
 def points_in_box(points: np.ndarray, box: np.ndarray) -> int:
@@ -140,7 +140,7 @@ def test_losses_hand_computed():
 
 
 def test_tiny_training_loss_falls(tmp_path):
-    from tadp.models.training.train import TrainConfig, load_training_state, train
+    from tadp.models.training.train import TrainConfig, train
 
     write_dataset(tmp_path / "data", 4, seed=11, progress=False)
     config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2)

@@ -8,7 +8,7 @@ import torch
 
 from tadp.models.config import VoxelConfig
 from tadp.models.voxelizer import Voxelizer
-from conftest import FRAMES, load_frame
+from support import FRAMES, load_frame
 
 
 def expected_fn(points: np.ndarray, config: VoxelConfig, max_voxels: int):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tadp.runtime.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_labels, read_points
+from tadp.core.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_labels, read_points
 
 __all__ = ["Sample", "KittiDataset", "augment"]
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
 __all__ = ["LossWeights", "focal_loss", "smooth_l1", "sine_difference", "iou_loss"]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tadp.runtime.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, camera_to_lidar_boxes,
+from tadp.core.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, camera_to_lidar_boxes,
                                 lidar_to_camera_boxes, write_labels)
 
 __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "SceneObject"]

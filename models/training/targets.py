@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tadp.runtime.geometry import bev_iou
+from tadp.core.geometry import bev_iou
 
 __all__ = ["AnchorTargets", "assign_targets", "direction_targets"]
 

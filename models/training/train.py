@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -11,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tadp.runtime.geometry import iou_3d_pairs
+from tadp.core.geometry import iou_3d_pairs
 
 from ..box_coder import decode_boxes, encode_boxes
 from ..build import build_model
-from ..detector import Detector
+from ..detector import SingleStageDetector
 from ..heads import HeadMaps
 from .dataset import KittiDataset, Sample, augment
 from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
@@ -46,7 +45,7 @@ def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
     return t.permute(1, 2, 0).reshape(count, k)
 
 
-def compute_losses(model: Detector, maps: HeadMaps, samples: list[Sample], weights: LossWeights) -> dict:
+def compute_losses(model: SingleStageDetector, maps: HeadMaps, samples: list[Sample], weights: LossWeights) -> dict:
     """The four loss terms over a batch, each normalised by the number of positive anchors."""
     anchors = model.anchors
     anchors_np = anchors.numpy().astype(np.float64)
@@ -90,7 +89,7 @@ def compute_losses(model: Detector, maps: HeadMaps, samples: list[Sample], weigh
     return out
 
 
-def save_checkpoint(path: Path, model: Detector, optimizer: torch.optim.Optimizer | None, state: dict) -> None:
+def save_checkpoint(path: Path, model: SingleStageDetector, optimizer: torch.optim.Optimizer | None, state: dict) -> None:
     """Weights as ``<path>`` (safetensors, no pickle); optimizer moments beside it as
     ``<stem>.optim.safetensors``; the rest (epoch, step, config, schedule) as ``<stem>.json``."""
     from safetensors.torch import save_file
@@ -112,7 +111,7 @@ def save_checkpoint(path: Path, model: Detector, optimizer: torch.optim.Optimize
     path.with_suffix(".json").write_text(json.dumps(state, indent=2))
 
 
-def load_training_state(path: Path, model: Detector, optimizer: torch.optim.Optimizer) -> dict:
+def load_training_state(path: Path, model: SingleStageDetector, optimizer: torch.optim.Optimizer) -> dict:
     from safetensors.torch import load_file
 
     from ..build import load_checkpoint
@@ -206,10 +205,10 @@ def _progress(iterable, desc: str):
 
 
 @torch.no_grad()
-def validate(model: Detector, dataset: KittiDataset) -> dict:
+def validate(model: SingleStageDetector, dataset: KittiDataset) -> dict:
     """Car AP (BEV and 3-D at IoU 0.7, 40-point, Moderate) on held-out frames, with the runtime's NMS."""
-    from tadp.runtime.evaluation import evaluate_frames
-    from tadp.runtime.nms import rotated_nms
+    from tadp.core.evaluation import evaluate_frames
+    from tadp.core.nms import rotated_nms
 
     model.eval()
     predictions = {}

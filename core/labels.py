@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
-
 import numpy as np
 
-from .kitti import Calibration, KittiObject, boxes_2d_from_lidar, lidar_to_camera_boxes, write_labels
+from .kitti import Calibration, KittiObject, boxes_2d_from_lidar, lidar_to_camera_boxes
 
-__all__ = ["lidar_predictions_to_objects", "write_kitti_predictions"]
+__all__ = ["lidar_predictions_to_objects"]
 
 
 def lidar_predictions_to_objects(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, class_names,
@@ -30,20 +28,3 @@ def lidar_predictions_to_objects(boxes: np.ndarray, scores: np.ndarray, labels: 
         objects.append(KittiObject(class_names[int(labels[i])], 0.0, 0, alpha, boxes_2d[i], np.array([h, w, l]),
                                    np.array([x, y, z]), float(ry), float(scores[i])))
     return objects
-
-
-def write_kitti_predictions(cloud_path, boxes, out_dir, calib_path) -> Path:
-    """Write the KITTI label file of one cloud's detections (``Box`` records) into ``out_dir``."""
-    if calib_path is None:
-        raise SystemExit("--kitti-labels needs --calib (a KITTI calib file, or a folder of them)")
-    calib_path = Path(calib_path)
-    stem = Path(cloud_path).stem
-    calib = Calibration.from_file(calib_path / f"{stem}.txt" if calib_path.is_dir() else calib_path)
-    array = np.array([[b.x, b.y, b.z, b.l, b.w, b.h, b.yaw] for b in boxes]).reshape(-1, 7)
-    objects = lidar_predictions_to_objects(array, np.array([b.score for b in boxes]),
-                                           np.array([b.label for b in boxes]), {b.label: b.name for b in boxes},
-                                           calib)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    write_labels(out / f"{stem}.txt", objects)
-    return out / f"{stem}.txt"

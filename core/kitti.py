@@ -8,13 +8,13 @@ in the Velodyne frame (x forward, y left, z up). ``yaw = -ry - pi / 2``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Calibration", "KittiObject", "read_labels", "write_labels", "format_label", "camera_to_lidar_boxes",
-           "lidar_to_camera_boxes", "fov_mask", "difficulty", "boxes_2d_from_lidar", "read_points",
+__all__ = ["Calibration", "KittiObject", "read_labels", "write_labels", "labels_text", "format_label",
+           "camera_to_lidar_boxes", "lidar_to_camera_boxes", "fov_mask", "difficulty", "boxes_2d_from_lidar", "read_points",
            "IMAGE_SIZE", "DIFFICULTY_NAMES"]
 
 IMAGE_SIZE = (1242, 375)  # (width, height) of image_2 for the 2011_09_26 recordings
@@ -140,8 +140,13 @@ def format_label(obj: KittiObject) -> str:
     return text if obj.score is None else f"{text} {obj.score:.4f}"
 
 
+def labels_text(objects: list[KittiObject]) -> str:
+    """The ``label_2`` file of ``objects``: one line each (with the score when there is one)."""
+    return "".join(format_label(o) + "\n" for o in objects)
+
+
 def write_labels(path: str | Path, objects: list[KittiObject]) -> None:
-    Path(path).write_text("".join(format_label(o) + "\n" for o in objects))
+    Path(path).write_text(labels_text(objects))
 
 
 def camera_to_lidar_boxes(camera: np.ndarray, calib: Calibration) -> np.ndarray:
@@ -217,7 +222,6 @@ def difficulty(obj: KittiObject) -> int:
 
 def read_points(path: str | Path) -> np.ndarray:
     """A KITTI velodyne ``.bin``: ``[N, 4]`` float32 (x, y, z, reflectance)."""
-    data = np.fromfile(path, dtype=np.float32)
-    if data.size % 4:
-        raise ValueError(f"{path}: {data.size} float32 values, not a multiple of 4")
-    return data.reshape(-1, 4)
+    from .cloud_formats import DecodeLimits, read_bin
+
+    return read_bin(Path(path).read_bytes(), DecodeLimits())

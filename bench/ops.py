@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -17,22 +16,26 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tadp.core.cloud_formats import read_cloud
+from tadp.models.config import preset
 from tadp.models.ops import sparse as sp
 from tadp.models.ops.deform_conv import DeformConv2d
+from tadp.models.sparse_backbone import sparse_shape
 
-from .benchmark import median_ms
+from .timing import median_ms
 
-# KITTI car range and voxel grid, (x, y, z) order for the points.
-POINT_RANGE = np.array([0.0, -40.0, -3.0, 70.4, 40.0, 1.0])
-VOXEL_SIZE = np.array([0.05, 0.05, 0.1])
-SPATIAL_SHAPE = [41, 1600, 1408]
+# The paper's KITTI car grid (1408 x 1600 x 40 voxels), taken from its preset.
+KITTI_VOXELS = preset("tadp_kitti_car").voxel
+SPATIAL_SHAPE = sparse_shape(KITTI_VOXELS.grid_size)
 
 
 def frame_voxel_sites(path: str) -> np.ndarray:
     """Unique voxel sites ``[V, 4]`` int32 (batch, z, y, x) of a KITTI .bin inside the car range."""
-    points = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-    cell = np.floor((points[:, :3] - POINT_RANGE[:3]) / VOXEL_SIZE).astype(np.int64)
-    grid = np.round((POINT_RANGE[3:] - POINT_RANGE[:3]) / VOXEL_SIZE).astype(np.int64)
+    points = read_cloud(path)
+    low, high = np.array(KITTI_VOXELS.point_range[:3]), np.array(KITTI_VOXELS.point_range[3:])
+    size = np.array(KITTI_VOXELS.voxel_size)
+    cell = np.floor((points[:, :3] - low) / size).astype(np.int64)
+    grid = np.round((high - low) / size).astype(np.int64)
     cell = np.unique(cell[((cell >= 0) & (cell < grid)).all(axis=1)], axis=0)
     return np.concatenate([np.zeros((len(cell), 1)), cell[:, ::-1]], axis=1).astype(np.int32)
 
@@ -47,11 +50,9 @@ class _SparseLayer(torch.nn.Module):
 
 
 def _time_onnx(path: str, feeds: dict, threads: int, repeat: int) -> float:
-    import onnxruntime as ort
+    from tadp.runtime.session import create_session
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
+    session = create_session(path, threads)
     return median_ms(lambda: session.run(None, feeds), repeat)
 
 

@@ -1,0 +1,43 @@
+"""``tadp bench``'s report as markdown (the README's performance section)."""
+
+from __future__ import annotations
+
+from tadp.core.stages import STAGE_NAMES
+
+__all__ = ["to_markdown"]
+
+
+def to_markdown(report: dict) -> str:
+    peak = report["gemm_peak_gflops"]
+    lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}); preset "
+             f"`{report['preset']}`; {report['threads']} threads for every contender (spconv: 1); medians of "
+             f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s.",
+             "", "| cloud | points | voxels | onnxruntime ms | PyTorch eager ms | speed-up | NMS ms | "
+                 "spconv backbone (1 thr) ms | our backbone, torch (1 thr) ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in report["clouds"].items():
+        sp = r.get("spconv_backbone_ms")
+        ours = r.get("ours_torch_backbone_1thread_ms")
+        lines.append(f"| {name} | {r['points']} | {r['voxels']} | {r['onnx_ms']:.0f} | {r['eager_ms']:.0f} | "
+                     f"{r['speedup_onnx_vs_eager']:.2f}x | {r['nms_ms']:.1f} | "
+                     f"{'-' if sp is None else f'{sp:.0f}'} | {'-' if ours is None else f'{ours:.0f}'} |")
+    lines += ["", "Per stage (ms; GFLOP executed; achieved GFLOP/s in onnxruntime):", "",
+              "| cloud | stage | onnxruntime ms | PyTorch eager ms | GFLOP | onnxruntime GFLOP/s | % of GEMM peak |",
+              "|---|---|---|---|---|---|---|"]
+    for name, r in report["clouds"].items():
+        for stage in STAGE_NAMES:
+            onnx_ms = r["onnx_stage_ms"].get(stage, 0.0)
+            eager = r["eager_stage_ms"].get(stage)
+            gflop = r["gflop"].get(stage, 0.0)
+            rate = gflop / (onnx_ms / 1e3) if onnx_ms > 0 and gflop else 0.0
+            lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if eager is None else f'{eager:.1f}'} | "
+                         f"{gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
+    if "service" in report:
+        s = report["service"]
+        lines += ["", f"Service (real uvicorn process, one frame per request; peak RSS {s['peak_rss_mb']:.0f} MB):",
+                  "", "| clients | p50 ms | p95 ms | p99 ms | requests/s |", "|---|---|---|---|---|"]
+        for clients in ("1", "2", "4"):
+            c = s[clients]
+            lines.append(f"| {clients} | {c['p50_ms']:.0f} | {c['p95_ms']:.0f} | {c['p99_ms']:.0f} | "
+                         f"{c['requests_per_s']:.2f} |")
+    return "\n".join(lines)

@@ -1,0 +1,95 @@
+"""``tadp bench``: the performance picture in one run, same weights and threads for every contender.
+
+* per stage (voxelize, index maps, sparse backbone, neck, head, decode, NMS) and end to end: onnxruntime with
+  the ONNX file, PyTorch eager with the same model, and for the sparse backbone real spconv (one thread: its
+  CPU kernels are wrong with more) and our ops in PyTorch;
+* FLOPs per stage and achieved GFLOP/s against this machine's fp32 GEMM peak, measured in the same run;
+* cost against the work: full sweeps range-cropped to 5k..120k points, with active voxels;
+* the service: latency percentiles and requests per second at 1, 2 and 4 concurrent clients against a real
+  uvicorn process, and its peak resident memory.
+
+onnxruntime runs in a spawned process that does no torch compute (PyTorch's OpenMP threads keep spinning after
+a torch op and slow onnxruntime in the same process). Per-stage onnxruntime times come from its profiler on an
+unsimplified copy of the graph, whose nodes keep the exporter's stack traces; each node is attributed to the
+stage whose source file produced it.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .load import serve_and_load
+from .peak import gemm_peak
+from .profile import onnx_worker
+from .report import to_markdown
+from .spconv_twin import backbone_vs_spconv
+from .timing import median_ms
+
+__all__ = ["run_benchmark", "to_markdown", "median_ms"]
+
+
+def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndarray], threads: int = 2,
+                  repeat: int = 5, quick: bool = False, service_requests: int = 10) -> dict:
+    import torch
+
+    from tadp.core.nms import rotated_nms
+    from tadp.export.onnx_export import export_onnx
+    from tadp.models import build_model
+    from tadp.models.info import stage_costs
+
+    torch.set_num_threads(threads)
+    model = build_model(preset, checkpoint)
+    report: dict = {"preset": preset, "checkpoint": checkpoint, "threads": threads, "repeat": repeat,
+                    "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                                "python": platform.python_version()},
+                    "command": "tadp bench" + (" --quick" if quick else "")}
+    report["gemm_peak_gflops"] = gemm_peak(threads)
+    first = next(iter(frames))
+    frame_points = frames[first]
+    # Scaling clouds: the largest frame cropped to growing radii.
+    biggest = max(frames.values(), key=len)
+    radius = np.hypot(biggest[:, 0], biggest[:, 1])
+    order = np.argsort(radius)
+    sizes = [5000, 20000, 60000, 120000] if not quick else [5000]
+    scale_clouds = {f"{n // 1000}k points": biggest[order[:min(n, len(order))]] for n in sizes}
+    clouds = {**frames, **scale_clouds}
+
+    with tempfile.TemporaryDirectory() as tmp:
+        production, profiling = str(Path(tmp) / "model.onnx"), str(Path(tmp) / "profiling.onnx")
+        export_onnx(model, production, frame_points, checkpoint=checkpoint)
+        export_onnx(model, profiling, frame_points, checkpoint=checkpoint, simplify=False)
+        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+            onnx_times = pool.submit(onnx_worker, production, profiling, clouds, threads, repeat).result()
+
+        rows = {}
+        for name, points in clouds.items():
+            tensor = torch.from_numpy(points)
+            costs = {c.name: c for c in stage_costs(model, tensor)}
+            with torch.no_grad():
+                features, coords = model.voxelize(tensor)
+                indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+                eager = median_ms(lambda: model.predict(tensor), repeat)
+                boxes, scores, _ = (t.numpy() for t in model.predict(tensor))
+            nms_ms = median_ms(lambda: rotated_nms(boxes, scores, model.config.post.nms_iou,
+                                                    model.config.post.max_detections), repeat)
+            row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
+                   "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
+                   "onnx_stage_ms": onnx_times["stage_ms"][name],
+                   "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
+                   "gflop": {k: c.flops / 1e9 for k, c in costs.items()}}
+            row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]
+            if name in frames:
+                row["spconv_backbone_ms"], row["ours_torch_backbone_1thread_ms"] = backbone_vs_spconv(
+                    model, features, indices, repeat)
+            rows[name] = row
+        report["clouds"] = rows
+        if not quick or service_requests:
+            report["service"] = serve_and_load(production, frame_points, threads, service_requests)
+    return report

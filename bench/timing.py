@@ -1,0 +1,20 @@
+"""Wall-clock timing shared by every benchmark."""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+__all__ = ["median_ms"]
+
+
+def median_ms(fn, repeat: int, warmup: int = 1) -> float:
+    """Median wall time of ``fn()`` in ms over ``repeat`` runs after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)

@@ -1,0 +1,138 @@
+"""One inference pipeline for every backend: points -> backend -> score threshold -> rotated NMS -> result.
+
+A backend is anything with :class:`Backend`'s interface: the onnxruntime session
+(:class:`tadp.runtime.detector.OnnxBackend`) on the runtime side, the PyTorch model
+(:class:`tadp.models.backend.TorchBackend`) on the model side. Both return the graph's contract, decoded boxes
+before NMS, so everything after that is written once, here.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .kitti import Calibration, labels_text
+from .labels import lidar_predictions_to_objects
+from .nms import rotated_nms
+from .points import prepare_points
+
+__all__ = ["Box", "PostProcessing", "DetectionResult", "Backend", "Pipeline", "postprocess"]
+
+
+@dataclass(frozen=True)
+class Box:
+    """One detection in the LiDAR frame: centre ``x, y, z`` (m), size ``l, w, h`` (m), heading ``yaw`` (rad),
+    ``score`` and class index ``label`` (``name`` is its class name)."""
+
+    x: float
+    y: float
+    z: float
+    l: float
+    w: float
+    h: float
+    yaw: float
+    score: float
+    label: int
+    name: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PostProcessing:
+    """What the runtime does after the graph. ``score_threshold`` is the graph's own (a request can only raise
+    it); ``nms_iou`` and ``max_detections`` are the rotated-NMS defaults."""
+
+    class_names: tuple[str, ...]
+    score_threshold: float
+    nms_iou: float
+    max_detections: int
+
+
+@dataclass
+class DetectionResult:
+    """The detections of one cloud after NMS, best first.
+
+    Attributes:
+        array (ndarray[K, 7] float32): x, y, z, l, w, h, yaw (LiDAR frame, z at the centre).
+        scores (ndarray[K] float32), labels (ndarray[K] int64): index into ``class_names``.
+        num_points: points received; num_points_dropped: of those, dropped as non-finite.
+    """
+
+    array: np.ndarray
+    scores: np.ndarray
+    labels: np.ndarray
+    class_names: tuple[str, ...]
+    num_points: int
+    num_points_dropped: int = 0
+    timing_ms: dict = field(default_factory=dict)
+
+    @property
+    def boxes(self) -> list[Box]:
+        return [Box(*(float(v) for v in self.array[i]), float(self.scores[i]), int(self.labels[i]),
+                    self.class_names[int(self.labels[i])]) for i in range(len(self.array))]
+
+    def kitti_labels(self, calib: Calibration) -> str:
+        """The detections as KITTI ``label_2`` lines in the camera frame of ``calib`` (boxes wholly outside
+        image 2 are left out)."""
+        return labels_text(lidar_predictions_to_objects(self.array, self.scores, self.labels,
+                                                             self.class_names, calib))
+
+
+def postprocess(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, post: PostProcessing, *,
+                score_threshold: float | None = None, nms_iou: float | None = None,
+                max_detections: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes ``[M, 7]`` before NMS -> the kept ``(boxes [K, 7], scores [K], labels [K])``, best first.
+
+    A box with a non-finite value is dropped first (it cannot be compared, nor sent as JSON)."""
+    keep = np.isfinite(boxes).all(axis=1) & np.isfinite(scores)
+    if score_threshold is not None:
+        keep &= scores >= score_threshold
+    if not keep.all():
+        boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
+    order = rotated_nms(boxes, scores, post.nms_iou if nms_iou is None else nms_iou,
+                        post.max_detections if max_detections is None else max_detections)
+    return boxes[order].reshape(-1, 7), scores[order], labels[order]
+
+
+class Backend(Protocol):
+    """Points ``[N, 4]`` float32 (finite) -> the graph's contract: boxes ``[M, 7]``, scores ``[M]``, labels
+    ``[M]``, decoded and thresholded but before NMS. ``weights`` says which weights ran."""
+
+    name: str
+    weights: str
+    post: PostProcessing
+
+    def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class Pipeline:
+    """Runs a :class:`Backend` and the shared post-processing."""
+
+    def __init__(self, backend: Backend):
+        self.backend = backend
+
+    @property
+    def post(self) -> PostProcessing:
+        return self.backend.post
+
+    def detect(self, points, score_threshold: float | None = None, nms_iou: float | None = None,
+               max_detections: int | None = None) -> DetectionResult:
+        """Boxes after NMS, best first. ``points``: any ``[N, >= 4]`` array (extra columns dropped; non-finite
+        points dropped and counted). ``score_threshold`` can only raise the graph's own threshold."""
+        received = np.asarray(points)
+        cloud, dropped = prepare_points(received)
+        start = time.perf_counter()
+        boxes, scores, labels = self.backend.raw(cloud)
+        inference = time.perf_counter()
+        boxes, scores, labels = postprocess(np.asarray(boxes), np.asarray(scores), np.asarray(labels), self.post,
+                                            score_threshold=score_threshold, nms_iou=nms_iou,
+                                            max_detections=max_detections)
+        done = time.perf_counter()
+        return DetectionResult(boxes.astype(np.float32), scores.astype(np.float32), labels.astype(np.int64),
+                               self.post.class_names, len(received), dropped,
+                               {"inference": (inference - start) * 1e3, "nms": (done - inference) * 1e3})

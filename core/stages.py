@@ -1,0 +1,59 @@
+"""The detector's stages, named once. The export adapters, ``tadp info``, the profiler attribution of
+``tadp bench`` and the parity report all read this table.
+
+``module``: the model attribute that holds the stage's parameters (None: no parameters of its own).
+``sources``: file names (or path fragments) whose code belongs to the stage; the profiler attributes an
+ONNX node to the stage of the innermost project frame of its stack trace. ``outputs``: the stage-debug graph's
+tensors that the stage produces (the parity report compares them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Stage", "STAGES", "STAGE_NAMES", "STAGE_OUTPUTS", "stage_of_output", "stage_of_stack"]
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    module: str | None
+    sources: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("voxelize", "voxelizer", ("voxelizer.py",), ("voxel_features", "voxel_coords")),
+    Stage("index maps", None, ("index_maps.py",), ()),
+    Stage("sparse backbone", "backbone_3d", ("/sparse/", "sparse_backbone.py"), ("bev_map",)),
+    Stage("neck", "backbone_2d", ("tfra.py", "msfa.py", "tadp_neck.py", "second_neck.py", "layers.py"),
+          ("neck_features",)),
+    Stage("head", "dense_head", ("heads.py", "deform_conv.py"), ("cls_probs", "box_maps", "dir_maps", "iou_maps")),
+    Stage("decode", None, ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels")),
+)
+STAGE_NAMES = tuple(s.name for s in STAGES)
+# Extra outputs of the stage-by-stage debug export, in order, after the production outputs.
+STAGE_OUTPUTS = tuple(o for s in STAGES for o in s.outputs)
+
+
+def stage_of_output(output: str) -> str:
+    return next(s.name for s in STAGES if output in s.outputs)
+
+
+def stage_of_stack(stack: str) -> str:
+    """The stage of an exported node, from the innermost project frame of its stack trace (file and code line).
+    The exporter records frames down to module ``forward`` calls, so map construction shows as the
+    ``self.index_map(x)`` line of a sparse conv; decoding lives in the detector's ``decode*`` methods, and nodes
+    with no project frame are counted as decoding too."""
+    lines = stack.splitlines()
+    frames = [(lines[i].strip(), lines[i + 1].strip() if i + 1 < len(lines) else "")
+              for i in range(len(lines)) if lines[i].strip().startswith("File ")]
+    for where, code in reversed(frames):
+        if "index_map(" in code:
+            return "index maps"
+        for stage in STAGES:
+            if any(source in where for source in stage.sources):
+                return stage.name
+        if "detector.py" in where and "decode" in where:
+            return "decode"
+    return "decode"

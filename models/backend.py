@@ -1,0 +1,46 @@
+"""The PyTorch model as a backend of the shared inference pipeline (:mod:`tadp.core.pipeline`): the reference
+to compare the ONNX file against on a user's own clouds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tadp.core.pipeline import Pipeline, PostProcessing
+from tadp.core.points import as_points
+
+from .build import build_model, default_checkpoint, describe_weights
+from .detector import SingleStageDetector
+
+__all__ = ["TorchBackend", "torch_pipeline"]
+
+
+class TorchBackend:
+    """``SingleStageDetector.predict`` behind the :class:`~tadp.core.pipeline.Backend` interface.
+
+    ``weights`` says which weights ran, in the words ``tadp export`` writes into a file's metadata."""
+
+    name = "torch"
+
+    def __init__(self, model: SingleStageDetector, weights: str):
+        self.model = model.eval()
+        self.weights = weights
+        post = model.config.post
+        self.post = PostProcessing(tuple(model.config.class_names), post.score_threshold, post.nms_iou,
+                                   post.max_detections)
+
+    @torch.no_grad()
+    def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        boxes, scores, labels = self.model.predict(torch.from_numpy(as_points(points)))
+        return boxes.numpy(), scores.numpy(), labels.numpy()
+
+
+def torch_pipeline(preset: str, checkpoint: str | Path | None = None, *, untrained: bool = False) -> Pipeline:
+    """The preset with its weights: ``checkpoint``, else the shipped default (as ``tadp export`` picks it), else
+    (or with ``untrained``) the fixed-seed initialisation."""
+    if checkpoint is None and not untrained:
+        checkpoint = default_checkpoint(preset)
+    model = build_model(preset, checkpoint)
+    return Pipeline(TorchBackend(model, describe_weights(checkpoint)))

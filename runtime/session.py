@@ -1,0 +1,25 @@
+"""The one place an onnxruntime session is made (CPU provider, thread settings, memory arena)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["create_session"]
+
+
+def create_session(model: str | Path | bytes, threads: int | None = None, *, profile_prefix: str | None = None):
+    """An ``onnxruntime.InferenceSession`` on the CPU.
+
+    ``threads``: intra-op threads (None: onnxruntime's default, one per core); inter-op parallelism stays at 1,
+    since the graph is one chain. ``profile_prefix``: turn on onnxruntime's profiler, writing there."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    if profile_prefix is not None:
+        options.enable_profiling = True
+        options.profile_file_prefix = profile_prefix
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])

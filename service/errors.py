@@ -1,0 +1,65 @@
+"""The service's one error shape, ``{"error": {"code", "message"}}``, and the handlers that produce it.
+
+Every rejection is a 4xx with a message that says what was wrong; a 500 carries only the stable code
+``internal`` (never a path or a trace) and is counted in the metrics."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .metrics import Metrics
+
+__all__ = ["ApiError", "ClientGone", "error_response", "install_error_handlers", "CLIENT_CLOSED_REQUEST"]
+
+log = logging.getLogger("tadp.service")
+# nginx's status for "the client closed the connection before the answer": nobody reads the response.
+CLIENT_CLOSED_REQUEST = 499
+
+
+class ApiError(Exception):
+    def __init__(self, status: int, code: str, message: str, headers: dict | None = None):
+        super().__init__(message)
+        self.status, self.code, self.message, self.headers = status, code, message, headers or {}
+
+
+class ClientGone(Exception):
+    """The client disconnected before its body was read in full."""
+
+
+def error_response(status: int, code: str, message: str, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, exc: ApiError):
+        metrics.errors.labels(exc.code).inc()
+        return error_response(exc.status, exc.code, exc.message, exc.headers)
+
+    @app.exception_handler(ClientGone)
+    async def client_gone(request: Request, exc: ClientGone):
+        metrics.errors.labels("client_disconnect").inc()
+        log.info("client %s disconnected during the upload of %s", request.client.host if request.client else "?",
+                 request.url.path)
+        return Response(status_code=CLIENT_CLOSED_REQUEST)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError):
+        fields = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:])}: {e['msg']}" for e in exc.errors())
+        metrics.errors.labels("bad_parameter").inc()
+        return error_response(422, "bad_parameter", fields or "invalid request")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        return error_response(exc.status_code, "http_error", str(exc.detail))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception):  # never leak paths or traces
+        metrics.errors.labels("internal").inc()
+        log.error("internal error on %s: %s: %s", request.url.path, type(exc).__name__, exc)
+        return error_response(500, "internal", "internal error")

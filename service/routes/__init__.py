@@ -1,0 +1,7 @@
+"""The HTTP API's routers, one module per resource."""
+
+from .detect import router as detect_router
+from .health import router as health_router
+from .model import router as model_router
+
+__all__ = ["detect_router", "health_router", "model_router"]

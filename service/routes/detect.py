@@ -1,0 +1,64 @@
+"""``POST /detect``: one point cloud in, boxes out. The accepted bodies are those of
+:data:`tadp.core.cloud_formats.FORMATS`, plus a multipart form with a file field and an optional calibration."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Depends, Query, Request
+from starlette.concurrency import run_in_threadpool
+
+from tadp.core import cloud_formats
+from tadp.core.cloud_formats import MAX_POINT_DIM, DecodeLimits
+from tadp.core.kitti import Calibration
+from tadp.runtime.detector import Detector
+
+from ..body import MULTIPART, read_cloud_request
+from ..deps import AppState, get_detector, get_state, require_api_key
+from ..errors import ApiError
+from ..schemas import DetectResponse, ErrorResponse
+
+router = APIRouter(dependencies=[Depends(require_api_key)])
+
+ERRORS = (400, 401, 413, 415, 422, 503)
+
+
+def request_body_doc() -> dict:
+    """The OpenAPI request body, one entry per registered format. An empty body is a cloud of 0 points."""
+    binary = {"type": "string", "format": "binary"}
+    content = {fmt.media_types[0]: {"schema": binary, "description": fmt.doc} for fmt in cloud_formats.FORMATS}
+    content[MULTIPART] = {"schema": {"type": "object", "properties": {
+        "file": {**binary, "description": ", ".join(cloud_formats.suffixes()) + " file (format from its name)"},
+        "calib": {"type": "string", "description": "KITTI calib text: adds kitti_labels"}}}}
+    return {"requestBody": {"required": False, "content": content}}
+
+
+@router.post("/detect", response_model=DetectResponse, summary="detect objects in one point cloud",
+             responses={code: {"model": ErrorResponse} for code in ERRORS}, openapi_extra=request_body_doc())
+async def detect(request: Request, detector: Detector = Depends(get_detector), state: AppState = Depends(get_state),
+                 point_dim: int = Query(4, ge=4, le=MAX_POINT_DIM,
+                                        description="float32 values per point (application/octet-stream)"),
+                 score_threshold: float | None = Query(None, ge=0, le=1),
+                 nms_iou: float | None = Query(None, ge=0, le=1),
+                 max_detections: int | None = Query(None, ge=1, le=1000)):
+    settings = state.settings
+    started = time.perf_counter()
+    cloud = await read_cloud_request(request, DecodeLimits(point_dim, settings.max_points, settings.max_body_bytes))
+    calib = None
+    if cloud.calib is not None:
+        try:
+            calib = Calibration.from_text(cloud.calib)
+        except ValueError:
+            raise ApiError(422, "bad_calib", "calib must hold P2, R0_rect and Tr_velo_to_cam lines of numbers") \
+                from None
+    state.metrics.points.observe(len(cloud.points))
+    decoded = time.perf_counter()
+    result = await run_in_threadpool(detector.detect, cloud.points, score_threshold, nms_iou, max_detections)
+    meta = detector.metadata
+    return DetectResponse(
+        boxes=[{**b.as_dict(), "label": b.name} for b in result.boxes], num_points=result.num_points,
+        num_points_dropped=result.num_points_dropped,
+        model={"name": meta.preset, "version": meta.versions.get("tadp", ""), "sha256": detector.sha256},
+        timing_ms={"decode": (decoded - started) * 1e3, "inference": result.timing_ms["inference"],
+                   "nms": result.timing_ms["nms"]},
+        kitti_labels=result.kitti_labels(calib) if calib is not None else None)

@@ -1,0 +1,51 @@
+"""The ``tadp`` command as a user scripts it: both backends of ``tadp detect`` run the same weights by default
+and give the same boxes; KITTI labels and pictures are written; ``tadp detect`` on the onnx backend never
+imports torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from support import load_frame
+
+SHIPPED_WEIGHTS = "trained checkpoint tadp_lite_kitti_car.safetensors"
+
+
+def tadp(*args: str, cwd=None) -> dict:
+    out = subprocess.run([sys.executable, "-m", "tadp.cli", *args], capture_output=True, text=True, timeout=600,
+                         cwd=cwd)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+def test_detect_backends_agree_and_say_which_weights_ran(shipped_onnx, kitti_dir, tmp_path):
+    path, checkpoint = shipped_onnx
+    frame = str(kitti_dir / "velodyne" / "000008.bin")
+    tadp("detect", frame, "--onnx", str(path), "--json", str(tmp_path / "onnx.json"), "--threads", "1",
+         "--kitti-labels", str(tmp_path / "labels"), "--calib", str(kitti_dir / "calib"), "--png", str(tmp_path))
+    tadp("detect", frame, "--backend", "torch", "--json", str(tmp_path / "torch.json"), "--threads", "1")
+    onnx_run, torch_run = (json.loads((tmp_path / f"{name}.json").read_text()) for name in ("onnx", "torch"))
+    assert (onnx_run["backend"], torch_run["backend"]) == ("onnxruntime", "torch")
+    if checkpoint is not None:  # the torch backend picks the shipped checkpoint by default, as tadp export does
+        assert onnx_run["weights"] == torch_run["weights"] == SHIPPED_WEIGHTS
+    a, b = onnx_run["results"][0], torch_run["results"][0]
+    assert a["num_points"] == b["num_points"] == len(load_frame(kitti_dir, "000008"))
+    assert [x["name"] for x in a["boxes"]] == [x["name"] for x in b["boxes"]]
+    for x, y in zip(a["boxes"], b["boxes"]):
+        assert x["score"] == pytest.approx(y["score"], abs=1e-4) and x["x"] == pytest.approx(y["x"], abs=1e-3)
+    labels = (tmp_path / "labels" / "000008.txt").read_text().splitlines()
+    assert len(labels) <= len(a["boxes"]) and all(len(line.split()) == 16 for line in labels)
+    assert (tmp_path / "000008.png").stat().st_size > 1000
+
+
+def test_detect_with_the_onnx_backend_never_imports_torch(shipped_onnx, kitti_dir):
+    code = ("import sys\nfrom tadp.cli import main\n"
+            f"main(['detect', {str(kitti_dir / 'velodyne' / '000008.bin')!r}, '--onnx', {str(shipped_onnx[0])!r}, "
+            "'--threads', '1'])\nassert 'torch' not in sys.modules, 'tadp detect imported torch'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert json.loads(out.stdout)["results"][0]["num_points"] == 17238

@@ -1,0 +1,153 @@
+"""Faults at the service's edges: malformed bodies the decoders must refuse (never a 500), a client that
+disconnects mid-upload, and start-up refusals of ``tadp serve`` in one line with exit code 2."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+from fastapi.testclient import TestClient
+from onnx import TensorProto, helper
+
+from tadp.core import cloud_formats
+from tadp.runtime.detector import Detector
+from tadp.service.app import create_app
+from tadp.service.settings import Settings
+from cloud_samples import CLOUD, ply_header, valid_files
+
+
+@pytest.fixture(scope="module")
+def served(shipped_onnx):
+    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=1 << 20, max_points=100_000)
+    app = create_app(settings)
+    with TestClient(app) as client:
+        yield app, client
+
+
+def errors_counted(client, cause: str) -> float:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith(f'tadp_errors_total{{cause="{cause}"}}'):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def test_openapi_documents_every_registered_format_and_an_optional_body(served):
+    _, client = served
+    body = client.get("/openapi.json").json()["paths"]["/detect"]["post"]["requestBody"]
+    assert body["required"] is False  # an empty body is a cloud of 0 points
+    documented = set(body["content"])
+    assert documented == {f.media_types[0] for f in cloud_formats.FORMATS} | {"multipart/form-data"}
+    for f in cloud_formats.FORMATS:
+        assert body["content"][f.media_types[0]]["description"] == f.doc
+
+
+def test_every_alias_media_type_is_accepted(served):
+    _, client = served
+    for f in cloud_formats.FORMATS:
+        for media_type in f.media_types:
+            r = client.post("/detect", content=valid_files()[f.name][0], headers={"Content-Type": media_type})
+            assert r.status_code == 200, (media_type, r.text)
+            assert r.json()["num_points"] == len(CLOUD)
+
+
+def test_ply_repeated_property_inside_multipart_is_422(served):
+    _, client = served
+    data = ply_header(3, properties=("float x", "float y", "float z", "float x")) + CLOUD.tobytes()
+    r = client.post("/detect", files={"file": ("cloud.ply", data)})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "bad_cloud"
+    assert "declared twice" in r.json()["error"]["message"]
+
+
+def test_multipart_whose_file_field_is_itself_multipart_is_422(served):
+    _, client = served
+    inner = (b"--inner\r\nContent-Disposition: form-data; name=\"file\"; filename=\"c.bin\"\r\n\r\n"
+             + CLOUD.tobytes() + b"\r\n--inner--\r\n")
+    outer = (b"--outer\r\nContent-Disposition: form-data; name=\"file\"; filename=\"cloud.bin\"\r\n"
+             b"Content-Type: multipart/mixed; boundary=inner\r\n\r\n" + inner + b"\r\n--outer--\r\n")
+    r = client.post("/detect", content=outer, headers={"Content-Type": "multipart/form-data; boundary=outer"})
+    assert r.status_code == 422, r.text
+    assert r.json()["error"]["code"] == "bad_multipart" and "itself a multipart body" in r.json()["error"]["message"]
+
+
+def test_a_client_that_disconnects_mid_upload_is_its_own_cause(served):
+    app, client = served
+    before_internal, before_gone = errors_counted(client, "internal"), errors_counted(client, "client_disconnect")
+    messages = [{"type": "http.request", "body": CLOUD.tobytes()[:16], "more_body": True},
+                {"type": "http.disconnect"}]
+    sent = []
+
+    async def receive():
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message):
+        sent.append(message)
+
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": "/detect", "raw_path": b"/detect", "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/octet-stream"), (b"content-length", b"48")],
+             "client": ("127.0.0.1", 5000), "server": ("127.0.0.1", 8000), "app": app}
+    asyncio.run(app(scope, receive, send))
+    assert sent[0]["status"] == 499
+    assert errors_counted(client, "client_disconnect") == before_gone + 1
+    assert errors_counted(client, "internal") == before_internal
+    assert client.post("/detect", content=CLOUD.tobytes(),
+                       headers={"Content-Type": "application/octet-stream"}).status_code == 200
+
+
+def _serve(model: str, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tadp.cli", "serve", "--onnx", model, "--port", "1", *extra],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _wrong_contract(path) -> None:
+    x = helper.make_tensor_value_info("cloud", TensorProto.FLOAT, ["n", 4])
+    y = helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["n", 4])
+    graph = helper.make_graph([helper.make_node("Identity", ["cloud"], ["boxes"])], "g", [x], [y])
+    onnx.save(helper.make_model(graph), str(path))
+
+
+def test_serve_refuses_a_bad_model_in_one_line(shipped_onnx, tmp_path):
+    good = shipped_onnx[0].read_bytes()
+    (tmp_path / "truncated.onnx").write_bytes(good[: len(good) // 3])
+    (tmp_path / "random.onnx").write_bytes(np.random.default_rng(0).bytes(4096))
+    _wrong_contract(tmp_path / "contract.onnx")
+    cases = {
+        "missing.onnx": "no such file",
+        "truncated.onnx": "cannot load",
+        "random.onnx": "cannot load",
+        "contract.onnx": "breaks the contract",
+    }
+    for name, reason in cases.items():
+        out = _serve(str(tmp_path / name))
+        assert out.returncode == 2, (name, out.stderr)
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("tadp serve: ") and reason in lines[0], (name, out.stderr)
+        assert str(tmp_path / name) in lines[0] and "Traceback" not in out.stderr
+    assert "make export" in _serve(str(tmp_path / "missing.onnx")).stderr
+    debug = _serve(str(tmp_path / "random.onnx"), "--debug")
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
+
+
+def test_a_detector_that_fails_inside_a_request_is_a_500_and_the_next_request_works(shipped_onnx):
+    detector = Detector(shipped_onnx[0], threads=1)
+    calls = {"n": 0}
+    real = detector.backend.raw
+
+    def flaky(points):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the warm-up is call 1
+            raise RuntimeError("onnxruntime failed")
+        return real(points)
+
+    detector.backend.raw = flaky
+    app = create_app(Settings(model_path=str(shipped_onnx[0]), threads=1), detector)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        r = client.post("/detect", content=CLOUD.tobytes(), headers={"Content-Type": "application/octet-stream"})
+        assert r.status_code == 500 and r.json() == {"error": {"code": "internal", "message": "internal error"}}
+        assert errors_counted(client, "internal") == 1
+        ok = client.post("/detect", content=CLOUD.tobytes(), headers={"Content-Type": "application/octet-stream"})
+        assert ok.status_code == 200
