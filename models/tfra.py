@@ -4,6 +4,13 @@ Three branches refine the BEV map at three scales: geometric (stride 1), structu
 (stride 4). Each branch is refined by an SC-Layer (two self-calibrated convolutions, 3x3 then 5x5, then a 1x1
 layer) with a self-residual; a downward residual carries finer features into the coarser branch and an upward
 residual (deconvolution) carries coarser features back; deconvolutions finally unify all three to stride 1.
+
+The input, as we read it: the paper says "the three features after the SP Blocks are used as the input of the
+next module". SECOND's SP blocks end in one BEV map (``conv_out`` at stride 8, height-compressed); the earlier
+SP blocks are 3-D maps at strides 1, 2 and 4 of the voxel grid that no BEV neck of this family consumes, and
+Fig. 2 draws one arrow from the BEV map into TFRA. So all three branches start from that one BEV map: the
+geometric stem at its stride, the structural and semantic stems by strided convolutions from it; the "three
+features" are those three stems.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ from ..build import build_model
 from ..detector import SingleStageDetector
 from ..heads import HeadMaps
 from .dataset import KittiDataset, Sample, augment
+from .giou import giou_loss
 from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
 from .targets import assign_targets, direction_targets
 
@@ -38,6 +39,8 @@ class TrainConfig:
     max_minutes: float | None = None  # stop (and save) when the wall-clock budget is spent
     val_frames: int = 0  # frames held out from the end of the data for the per-epoch validation AP
     weights: LossWeights = field(default_factory=LossWeights)
+    # Eq. 4's GIoU loss on the decoded boxes of positive anchors (the paper's best row, TADH with GIoU).
+    giou: bool = True
 
 
 def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
@@ -45,15 +48,21 @@ def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
     return t.permute(1, 2, 0).reshape(count, k)
 
 
-def compute_losses(model: SingleStageDetector, maps: HeadMaps, samples: list[Sample], weights: LossWeights) -> dict:
-    """The four loss terms over a batch, each normalised by the number of positive anchors."""
+def compute_losses(model: SingleStageDetector, maps: HeadMaps, samples: list[Sample], weights: LossWeights,
+                   giou: bool = True) -> dict:
+    """The loss terms over a batch, each normalised by the number of positive anchors.
+
+    ``total = lambda * cls + mu * (iou + giou) + omega * box + delta * dir`` (Eq. 4). Our reading of Eq. 4: the
+    paper gives ``L_giou = SmoothL1(1 - GIoU)`` beside the IoU-branch loss and no weight of its own, so it
+    shares mu with the IoU term; it is computed on the decoded boxes of positive anchors against their ground
+    truth, with gradients into the box branch."""
     anchors = model.anchors
     anchors_np = anchors.numpy().astype(np.float64)
     count = anchors.shape[0]
     num_classes = model.num_classes
     bins = model.config.post.num_dir_bins
     first = model.config.anchors[0]
-    terms = {"cls": 0.0, "box": 0.0, "dir": 0.0, "iou": 0.0}
+    terms = {"cls": 0.0, "box": 0.0, "dir": 0.0, "iou": 0.0, "giou": 0.0}
     positives = 0
     for b, sample in enumerate(samples):
         targets = assign_targets(anchors_np, sample.gt_boxes, sample.gt_labels, sample.ignore_boxes,
@@ -77,6 +86,8 @@ def compute_losses(model: SingleStageDetector, maps: HeadMaps, samples: list[Sam
         dir_target = torch.from_numpy(direction_targets(gt[:, 6].numpy(), bins, model.config.post.dir_offset))
         dir_logits = _per_anchor(maps.dir[b], count, bins)[index]
         terms["dir"] = terms["dir"] + torch.nn.functional.cross_entropy(dir_logits, dir_target, reduction="sum")
+        if giou:
+            terms["giou"] = terms["giou"] + giou_loss(decode_boxes(pred, pos_anchors), gt, smooth_l1)
         if maps.iou is not None:
             decoded = decode_boxes(pred.detach(), pos_anchors).numpy()
             target_iou = torch.from_numpy(iou_3d_pairs(decoded, gt.numpy())).float()
@@ -84,12 +95,13 @@ def compute_losses(model: SingleStageDetector, maps: HeadMaps, samples: list[Sam
     norm = max(positives, 1)
     out = {k: (v / norm if torch.is_tensor(v) else torch.tensor(0.0)) for k, v in terms.items()}
     out["total"] = (weights.cls * out["cls"] + weights.box * out["box"] + weights.dir * out["dir"]
-                    + weights.iou * out["iou"])
+                    + weights.iou * (out["iou"] + out["giou"]))
     out["positives"] = positives
     return out
 
 
-def save_checkpoint(path: Path, model: SingleStageDetector, optimizer: torch.optim.Optimizer | None, state: dict) -> None:
+def save_checkpoint(path: Path, model: SingleStageDetector, optimizer: torch.optim.Optimizer | None,
+                    state: dict) -> None:
     """Weights as ``<path>`` (safetensors, no pickle); optimizer moments beside it as
     ``<stem>.optim.safetensors``; the rest (epoch, step, config, schedule) as ``<stem>.json``."""
     from safetensors.torch import save_file
@@ -170,7 +182,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         for batch in bar:
             samples = [augment(dataset[int(i)], rng) for i in batch]
             maps = model([torch.from_numpy(s.points) for s in samples])
-            losses = compute_losses(model, maps, samples, config.weights)
+            losses = compute_losses(model, maps, samples, config.weights, giou=config.giou)
             optimizer.zero_grad()
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
