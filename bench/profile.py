@@ -19,6 +19,57 @@ from .timing import median_ms
 __all__ = ["onnx_worker"]
 
 
+def stage_of_optimized_nodes(original, optimized) -> dict[str, str]:
+    """Stage of every node of the graph onnxruntime runs (``optimized``), from the exporter's stack traces in
+    ``original``.
+
+    onnxruntime renames what it rewrites: a Conv re-laid out to NCHWc becomes ``<output>_nchwc``, fusions and
+    common-subexpression merges get new names, and it inserts layout reorders. A node keeps the stage of the
+    original node of the same name, else of the original producer of the tensor it is named after or of one of
+    its outputs (``_nchwc`` removed),
+    else of what feeds it in the optimised graph (a layout reorder in front of a convolution, of the
+    convolution it feeds). Without this, every renamed node would land in one bucket."""
+    stage_of_node, stage_of_tensor = {}, {}
+    for node in original.graph.node:
+        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
+        stage_of_node[node.name] = stage_of_stack(stack)
+        for tensor in node.output:
+            stage_of_tensor[tensor] = stage_of_node[node.name]
+    resolved: dict[str, str] = {}
+    for node in optimized.graph.node:
+        if node.name in stage_of_node:
+            resolved[node.name] = stage_of_node[node.name]
+            continue
+        for name in (node.name, *node.output):  # an NCHWc conv is named after the original's output
+            key = name.removesuffix("_nchwc")
+            if key in stage_of_tensor:
+                resolved[node.name] = stage_of_tensor[key]
+                break
+    producer = {t: n for n in optimized.graph.node for t in n.output}
+    consumers: dict[str, list] = {}
+    for n in optimized.graph.node:
+        for t in n.input:
+            consumers.setdefault(t, []).append(n)
+    for _ in range(8):  # propagate through chains of renamed nodes (reorder -> conv -> reorder)
+        changed = False
+        for node in optimized.graph.node:
+            if node.name in resolved:
+                continue
+            feeding = [producer[t] for t in node.input if t in producer]
+            fed = [c for t in node.output for c in consumers.get(t, [])]
+            from_inputs = [stage_of_tensor[t] for t in node.input if t in stage_of_tensor]
+            stages = []
+            for group in ((fed, feeding) if node.op_type == "ReorderInput" else (feeding, fed)):
+                stages += [resolved[n.name] for n in group if n.name in resolved]
+            stages = ([] if node.op_type == "ReorderInput" else from_inputs) + stages + from_inputs
+            if stages:
+                resolved[node.name] = stages[0]
+                changed = True
+        if not changed:
+            break
+    return resolved
+
+
 def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, repeat: int) -> dict:
     """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one."""
     import onnx
@@ -27,11 +78,12 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
     out = {"end_to_end_ms": {}, "stage_ms": {}}
     for name, points in clouds.items():
         out["end_to_end_ms"][name] = median_ms(lambda: session.run(None, {"points": points}), repeat)
-    graph = onnx.load(profiling)
-    stage_of_node = {}
-    for node in graph.graph.node:
-        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
-        stage_of_node[node.name] = stage_of_stack(stack)
+    original = onnx.load(profiling)
+    optimized_path = os.path.join(tempfile.gettempdir(), f"tadp_optimized_{os.getpid()}.onnx")
+    create_session(profiling, threads, optimized_path=optimized_path)
+    stage_of_node = stage_of_optimized_nodes(original, onnx.load(optimized_path, load_external_data=False))
+    Path(optimized_path).unlink()
+    out["unattributed_ms"] = {}
     for name, points in clouds.items():
         s = create_session(profiling, threads,
                            profile_prefix=os.path.join(tempfile.gettempdir(), f"tadp_profile_{os.getpid()}"))
@@ -40,10 +92,14 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
         profile = Path(s.end_profiling())
         events = json.loads(profile.read_text())
         profile.unlink()
-        totals = dict.fromkeys(STAGE_NAMES, 0.0)
+        totals, unattributed = dict.fromkeys(STAGE_NAMES, 0.0), 0.0
         for event in events:
             if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
-                node = event["name"][: -len("_kernel_time")]
-                totals[stage_of_node.get(node, "decode")] += event["dur"] / 1e3
+                stage = stage_of_node.get(event["name"][: -len("_kernel_time")])
+                if stage is None:
+                    unattributed += event["dur"] / 1e3
+                else:
+                    totals[stage] += event["dur"] / 1e3
         out["stage_ms"][name] = {k: v / (1 + repeat) for k, v in totals.items()}
+        out["unattributed_ms"][name] = unattributed / (1 + repeat)
     return out

@@ -82,6 +82,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
                    "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
                    "onnx_stage_ms": onnx_times["stage_ms"][name],
+                   "onnx_unattributed_ms": onnx_times["unattributed_ms"][name],
                    "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
                    "gflop": {k: c.flops / 1e9 for k, c in costs.items()}}
             row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]

@@ -20,6 +20,8 @@ def test_quick_benchmark(kitti_dir):
     assert row["onnx_stage_ms"]["index maps"] > 0 and row["onnx_stage_ms"]["voxelize"] > 0
     # The profiled stages account for the graph's time (profiling adds overhead, so allow a wide band).
     assert 0.3 * row["onnx_ms"] < sum(row["onnx_stage_ms"].values()) < 3 * row["onnx_ms"]
+    # Every node onnxruntime runs is attributed, the ones it renamed (NCHWc convs, fusions, reorders) included.
+    assert row["onnx_unattributed_ms"] <= 0.02 * sum(row["onnx_stage_ms"].values())
     assert np.isfinite(row["spconv_backbone_ms"]) and row["spconv_backbone_ms"] > 0
     service = report["service"]
     for clients in ("1", "2", "4"):

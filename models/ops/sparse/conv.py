@@ -168,12 +168,12 @@ class _SparseConv3d(SparseModule):
                     raise ValueError(f"indice_key {self.indice_key!r} is shared by convolutions of different "
                                      f"kind, kernel or dilation")
                 return recorded
-            built = submanifold_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry)
+            built = submanifold_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables)
         else:
             if recorded is not None:
                 raise ValueError(f"indice_key {self.indice_key!r} already exists in this sparse tensor "
                                  f"(only submanifold convolutions reuse maps)")
-            built = conv_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry)
+            built = conv_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables)
         if self.indice_key is not None:
             x.indice_dict[self.indice_key] = built
         return built
@@ -184,8 +184,9 @@ class _SparseConv3d(SparseModule):
                              f"got {x.features.shape[1]}")
         index_map = self.index_map(x)
         features = gather_gemm(x.features, index_map.neighbors, self.weight, self.bias)
+        same_sites = index_map.out_indices is x.indices  # submanifold: the output sites are the input's
         return SparseConvTensor(features, index_map.out_indices, index_map.out_spatial_shape, x.batch_size,
-                                x.indice_dict)
+                                x.indice_dict, x.site_tables if same_sites else [])
 
     def extra_repr(self) -> str:
         g = self.geometry

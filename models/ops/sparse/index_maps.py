@@ -30,6 +30,7 @@ __all__ = [
     "IndexMap",
     "SiteTable",
     "build_site_table",
+    "site_table",
     "gather_neighbors",
     "kernel_offsets",
     "submanifold_index_map",
@@ -112,10 +113,11 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp], int64): compact column id of each cell of the padded bird's-eye
-            grid; the id of an extra, empty column for unoccupied and margin cells.
+        column_of_cell (Tensor[B * Hp * Wp], int64): compact column id (1..C) of each cell of the padded
+            bird's-eye grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros,
+            one memset, rather than zeros plus a fill value, a second pass over the grid).
         row_of_column_z (Tensor[(C + 1) * Dp], int64): row of site (column, padded z); ``N`` where none.
-        low (tuple): margin below each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
+        low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
     """
 
     column_of_cell: torch.Tensor
@@ -123,6 +125,10 @@ class SiteTable:
     low: Triple
     padded: Triple
     batch_size: int
+    high: Triple = (0, 0, 0)
+
+    def covers(self, low: Triple, high: Triple) -> bool:
+        return all(a >= b for a, b in zip(self.low + self.high, low + high))
 
 
 def kernel_offsets(kernel_size: Triple) -> torch.Tensor:
@@ -146,12 +152,29 @@ def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size
     occupied = occupied.index_put((cell,), torch.ones_like(cell, dtype=torch.uint8))
     columns = torch.nonzero(occupied).squeeze(1)  # occupied cells, sorted
     num_columns = columns.shape[0]
-    column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device) + num_columns
-    column_of_cell = column_of_cell.index_put((columns,), torch.arange(num_columns, device=idx.device))
+    column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device)
+    column_of_cell = column_of_cell.index_put((columns,), torch.arange(1, num_columns + 1, device=idx.device))
     slot = column_of_cell.index_select(0, cell) * depth + idx[:, 1] + low[0]
     row_of_column_z = torch.zeros((num_columns + 1) * depth, dtype=torch.long, device=idx.device) + num_sites
     row_of_column_z = row_of_column_z.index_put((slot,), torch.arange(num_sites, device=idx.device))
-    return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size)
+    return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high))
+
+
+def site_table(tables: list[SiteTable] | None, indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
+               low: Triple, high: Triple) -> SiteTable:
+    """A table of ``indices`` with at least the margins ``low`` / ``high``: one from ``tables`` (the tables
+    already built for these sites, shared by every convolution of a level) or a new one, added to it. A new
+    table gets the larger of the two margins on both sides, so the level's other convolutions (a submanifold
+    conv and the strided conv that leaves the level) can use it too; wider margins change no row."""
+    if tables is None:
+        return build_site_table(indices, spatial_shape, batch_size, low, high)
+    for table in tables:
+        if table.covers(low, high):
+            return table
+    margin = tuple(max(a, b, c) for a, b, c in zip(low, high, (1, 1, 1)))
+    table = build_site_table(indices, spatial_shape, batch_size, margin, margin)
+    tables.append(table)
+    return table
 
 
 def gather_neighbors(table: SiteTable, sites: torch.Tensor, base_shift: Triple, taps: tuple) -> torch.Tensor:
@@ -180,12 +203,12 @@ def _taps(geometry: ConvGeometry) -> tuple:
 
 
 def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-                          geometry: ConvGeometry) -> IndexMap:
+                          geometry: ConvGeometry, tables: list[SiteTable] | None = None) -> IndexMap:
     """Submanifold map: outputs are the input sites; tap ``k`` reads the site at ``(k - ks // 2) * dilation``."""
     if any(k % 2 == 0 for k in geometry.kernel_size):
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {geometry.kernel_size}")
     reach = tuple((k // 2) * d for k, d in zip(geometry.kernel_size, geometry.dilation))
-    table = build_site_table(indices, spatial_shape, batch_size, reach, reach)
+    table = site_table(tables, indices, spatial_shape, batch_size, reach, reach)
     neighbors = gather_neighbors(table, indices, tuple(-r for r in reach), _taps(geometry))
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
@@ -203,7 +226,7 @@ def _decompose(keys: torch.Tensor, batch_size: int, shape: list[int]) -> torch.T
 
 
 def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-                   geometry: ConvGeometry) -> IndexMap:
+                   geometry: ConvGeometry, tables: list[SiteTable] | None = None) -> IndexMap:
     """Map of a regular (strided, padded) sparse convolution.
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
@@ -238,7 +261,7 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     low = tuple(geometry.padding)
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
-    table = build_site_table(indices, spatial_shape, batch_size, low, high)
+    table = site_table(tables, indices, spatial_shape, batch_size, low, high)
     base = out_indices.long() * torch.tensor([1, *geometry.stride], device=idx.device)
     base = torch.cat([base[:, :1], base[:, 1:]], dim=1)
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)

@@ -20,6 +20,8 @@ class SparseConvTensor:
         batch_size (int): number of samples the batch index ranges over.
         indice_dict (dict): index maps recorded under ``indice_key`` by earlier layers; shared, not copied,
             by :meth:`replace_feature`, so later layers (submanifold reuse, inverse convs) find them.
+        site_tables (list): row-lookup tables of these sites (``index_maps.SiteTable``), built once and shared
+            by every convolution that reads these sites.
     """
 
     features: torch.Tensor
@@ -27,6 +29,7 @@ class SparseConvTensor:
     spatial_shape: list[int]
     batch_size: int
     indice_dict: dict = field(default_factory=dict)
+    site_tables: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.spatial_shape = [int(s) for s in self.spatial_shape]
@@ -44,7 +47,8 @@ class SparseConvTensor:
 
     def replace_feature(self, features: torch.Tensor) -> "SparseConvTensor":
         """The same sites (and recorded index maps) with new features ``[N, C']``."""
-        return SparseConvTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict)
+        return SparseConvTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict,
+                                self.site_tables)
 
     def find_indice_pair(self, key: str | None):
         """The index map recorded under ``key``, or None (spconv's name for the lookup)."""
