@@ -38,8 +38,11 @@ parity: $(ONNX)
 serve: $(ONNX)
 	$(BIN)/tadp serve --onnx $(ONNX)
 
+# The shipped preset and the paper's, side by side (the paper's with untrained weights: timing only).
+BENCH_PRESETS ?= tadp_lite_kitti_car tadp_kitti_car
 bench: $(STAMP)
-	$(BIN)/tadp bench --preset $(PRESET) --json artifacts/bench.json --markdown artifacts/bench.md
+	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
+	  --json artifacts/bench.json --markdown artifacts/bench.md
 
 # The shipped checkpoint's recipe (see the model card in README.md): data, then a time-bounded run.
 train: $(STAMP)

@@ -91,6 +91,6 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
                     model, features, indices, repeat)
             rows[name] = row
         report["clouds"] = rows
-        if not quick or service_requests:
+        if service_requests:
             report["service"] = serve_and_load(production, frame_points, threads, service_requests)
     return report

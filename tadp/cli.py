@@ -243,15 +243,21 @@ def _bench(args: argparse.Namespace) -> int:
         raise SystemExit("tadp bench: needs the KITTI frames (set TADP_KITTI_DIR)")
     wanted = ["000008", "000001"] if args.quick else [Path(p).stem for p in paths]
     frames = {f"KITTI {Path(p).stem}": read_cloud(p) for p in paths if Path(p).stem in wanted}
-    preset = "tiny" if args.quick else args.preset
-    checkpoint = None if args.quick else (args.checkpoint or _default_checkpoint(preset))
-    report = run_benchmark(preset, checkpoint, frames, threads=args.threads, repeat=1 if args.quick else args.repeat,
-                           quick=args.quick, service_requests=2 if args.quick else args.requests)
-    text = to_markdown(report)
-    print(text)
+    presets = ["tiny"] if args.quick else (args.preset or [DEFAULT_PRESET])
+    reports, sections = [], []
+    for index, preset in enumerate(presets):
+        checkpoint = None if args.quick else (args.checkpoint or _default_checkpoint(preset))
+        # The service serves one file: it is loaded once, with the first preset.
+        requests = 2 if args.quick else (args.requests if index == 0 else 0)
+        report = run_benchmark(preset, checkpoint, frames, threads=args.threads,
+                               repeat=1 if args.quick else args.repeat, quick=args.quick, service_requests=requests)
+        reports.append(report)
+        sections.append(f"### `{preset}`\n\n" + to_markdown(report))
+        print(sections[-1], flush=True)
+    text = "\n\n".join(sections)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+        Path(args.json).write_text(json.dumps(reports if len(reports) > 1 else reports[0], indent=2))
     if args.markdown:
         Path(args.markdown).write_text(text + "\n")
     return 0
@@ -331,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(run=_serve)
 
     bench = commands.add_parser("bench", help="onnxruntime vs PyTorch vs spconv, per stage, on the real frames")
-    bench.add_argument("--preset", default=DEFAULT_PRESET)
+    bench.add_argument("--preset", action="append", default=None,
+                       help=f"repeat for several presets side by side (default: {DEFAULT_PRESET})")
     bench.add_argument("--checkpoint", default=None)
     bench.add_argument("--quick", action="store_true", help="smoke mode: tiny preset, two frames, one run")
     bench.add_argument("--threads", type=int, default=2)

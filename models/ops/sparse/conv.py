@@ -184,9 +184,12 @@ class _SparseConv3d(SparseModule):
                              f"got {x.features.shape[1]}")
         index_map = self.index_map(x)
         features = gather_gemm(x.features, index_map.neighbors, self.weight, self.bias)
-        same_sites = index_map.out_indices is x.indices  # submanifold: the output sites are the input's
+        if index_map.out_indices is x.indices:  # submanifold: the output sites are the input's
+            tables = x.site_tables
+        else:
+            tables = [index_map.out_table] if index_map.out_table is not None else []
         return SparseConvTensor(features, index_map.out_indices, index_map.out_spatial_shape, x.batch_size,
-                                x.indice_dict, x.site_tables if same_sites else [])
+                                x.indice_dict, tables)
 
     def extra_repr(self) -> str:
         g = self.geometry

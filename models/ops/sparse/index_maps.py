@@ -13,8 +13,11 @@ Two constructions carry everything:
   would cost ~100 ms of memset alone; the column tables cost a few. Both are padded by the convolution's reach,
   so a neighbour lookup is ``base + constant offset`` with no bounds checks, and the column gather is done once
   per (dy, dx), not per tap.
-* **output sites** of a strided or padded convolution are marked in a ``uint8`` occupancy grid at the output
-  resolution and read back with NonZero, which yields them unique and sorted by (b, z, y, x).
+* **output sites** of a strided or padded convolution are found in two NonZero stages: candidate bird's-eye
+  columns in a ``uint8`` grid over the output's (padded) B x H x W cells, then candidate (column, z) slots in a
+  ``[columns + 1, D]`` grid. They come out unique and sorted by (b, y, x, z), and the two stages are already
+  the output level's site table, so the next level's convolutions build none. (A single occupancy grid over
+  B x D x H x W would be 12M cells at KITTI's second level.)
 
 Coordinates are kept non-negative before any ``//`` or ``%`` (the exporter's integer-division pitfalls).
 """
@@ -97,6 +100,7 @@ class IndexMap:
         in_indices (Tensor[N, 4], int32) and in_spatial_shape: the input sites, kept for the inverse convolution.
         geometry (ConvGeometry): the convolution that made the map.
         subm (bool): whether it is a submanifold map (outputs are the inputs).
+        out_table (SiteTable | None): the output sites' lookup table, when building the map produced it.
     """
 
     out_indices: torch.Tensor
@@ -106,6 +110,7 @@ class IndexMap:
     in_spatial_shape: list[int]
     geometry: ConvGeometry
     subm: bool
+    out_table: "SiteTable | None" = None
 
 
 @dataclass
@@ -213,16 +218,47 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
 
-def _decompose(keys: torch.Tensor, batch_size: int, shape: list[int]) -> torch.Tensor:
-    """Flat non-negative keys ``((b * D + z) * H + y) * W + x`` back to ``[M, 4]`` int32 sites."""
-    depth, height, width = shape
-    x = keys - (keys // width) * width
-    rest = keys // width
-    y = rest - (rest // height) * height
-    rest = rest // height
-    z = rest - (rest // depth) * depth
-    b = rest // depth
-    return torch.stack([b, z, y, x], dim=1).int()
+def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size: int,
+                  out_shape: list[int]) -> tuple[torch.Tensor, SiteTable]:
+    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[N, k]``, and their site
+    table with a margin of one cell on every side (what a following 3x3x3 convolution needs)."""
+    (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
+    depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
+    device = qz.device
+    # Stage 1: candidate columns (b, y, x), in padded coordinates; invalid pairs land in one spare cell.
+    num_cells = batch_size * height * width
+    cell = (batch[:, None, None] * height + qy[:, :, None] + 1) * width + qx[:, None, :] + 1  # [N, ky, kx]
+    valid_yx = (vy[:, :, None] & vx[:, None, :]).long()
+    cell = cell * valid_yx + num_cells * (1 - valid_yx)
+    occupied = torch.zeros(num_cells + 1, dtype=torch.uint8, device=device)
+    occupied = occupied.index_put((cell.reshape(-1),), torch.ones_like(cell.reshape(-1), dtype=torch.uint8))
+    columns = torch.nonzero(occupied[:num_cells]).squeeze(1)  # sorted by (b, y, x)
+    num_columns = columns.shape[0]
+    column_of_cell = torch.zeros(num_cells + 1, dtype=torch.long, device=device)  # 0: the empty column
+    column_of_cell = column_of_cell.index_put((columns,), torch.arange(1, num_columns + 1, device=device))
+    # Stage 2: candidate (column, z) slots of the valid triples; invalid ones in one spare slot.
+    column = column_of_cell.index_select(0, cell.reshape(-1)).reshape(cell.shape)  # [N, ky, kx]
+    num_slots = (num_columns + 1) * depth
+    slot = (column * depth)[:, None] + (qz + 1)[:, :, None, None]  # [N, kz, ky, kx]
+    valid = (vz[:, :, None, None] & (valid_yx > 0)[:, None]).long()
+    slot = (slot * valid + num_slots * (1 - valid)).reshape(-1)
+    taken = torch.zeros(num_slots + 1, dtype=torch.uint8, device=device)
+    taken = taken.index_put((slot,), torch.ones_like(slot, dtype=torch.uint8))
+    out_slots = torch.nonzero(taken[:num_slots]).squeeze(1)  # sorted by (column, z)
+    num_out = out_slots.shape[0]
+    out_column = out_slots // depth
+    z = out_slots - out_column * depth - 1
+    flat = columns.index_select(0, out_column - 1)  # columns are >= 1 here
+    x = flat - (flat // width) * width - 1
+    rest = flat // width
+    y = rest - (rest // height) * height - 1
+    b = rest // height
+    out_indices = torch.stack([b, z, y, x], dim=1).int()
+    row_of_column_z = torch.zeros(num_slots, dtype=torch.long, device=device) + num_out
+    row_of_column_z = row_of_column_z.index_put((out_slots,), torch.arange(num_out, device=device))
+    table = SiteTable(column_of_cell[:num_cells], row_of_column_z, (1, 1, 1), (depth, height, width), batch_size,
+                      (1, 1, 1))
+    return out_indices, table
 
 
 def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
@@ -231,7 +267,7 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
     are every ``o`` with at least one active input in its window, exactly spconv's set. Candidates are
-    computed per axis (``[N, k]`` each) and combined into flat keys only at the end.
+    computed per axis (``[N, k]`` each) and combined only in the two selection stages of :func:`_output_sites`.
     """
     idx = indices.long()
     out_shape = geometry.output_shape(spatial_shape)
@@ -245,17 +281,7 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
         valid = (numerator >= 0) & (quotient * geometry.stride[axis] == clamped) & (quotient < out_shape[axis])
         per_axis_key.append(quotient)
         per_axis_valid.append(valid)
-    out_depth, out_height, out_width = out_shape
-    (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
-    key = ((idx[:, 0, None] * out_depth + qz) * (out_height * out_width))[:, :, None, None] \
-        + (qy * out_width)[:, None, :, None] + qx[:, None, None, :]
-    valid = (vz[:, :, None, None] & vy[:, None, :, None] & vx[:, None, None, :]).long()
-    num_cells = batch_size * out_depth * out_height * out_width
-    key = (key * valid + num_cells * (1 - valid)).reshape(-1)  # invalid pairs land in one spare cell
-    occupied = torch.zeros(num_cells + 1, dtype=torch.uint8, device=idx.device)
-    occupied = occupied.index_put((key,), torch.ones_like(key, dtype=torch.uint8))
-    out_keys = torch.nonzero(occupied[:num_cells]).squeeze(1)
-    out_indices = _decompose(out_keys, batch_size, out_shape)
+    out_indices, out_table = _output_sites(per_axis_key, per_axis_valid, idx[:, 0], batch_size, out_shape)
 
     # Input positions o * s - p + k d range over [-p, (out - 1) s - p + (k - 1) d]: pad the table to cover them.
     low = tuple(geometry.padding)
@@ -263,9 +289,9 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high)
     base = out_indices.long() * torch.tensor([1, *geometry.stride], device=idx.device)
-    base = torch.cat([base[:, :1], base[:, 1:]], dim=1)
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
-    return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False)
+    return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
+                    out_table=out_table)
 
 
 def inverse_index_map(forward: IndexMap) -> IndexMap:
