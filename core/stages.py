@@ -3,8 +3,10 @@
 
 ``module``: the model attribute that holds the stage's parameters (None: no parameters of its own).
 ``sources``: file names (or path fragments) whose code belongs to the stage; the profiler attributes an
-ONNX node to the stage of the innermost project frame of its stack trace. ``outputs``: the stage-debug graph's
-tensors that the stage produces (the parity report compares them).
+ONNX node to the stage of the innermost project frame of its stack trace. ``methods``: the detector's methods
+(``models/detector.py``) that run the stage, for code the exporter records no deeper frame of (the BEV map's
+scatter, say). ``outputs``: the stage-debug graph's tensors that the stage produces (the parity report
+compares them).
 """
 
 from __future__ import annotations
@@ -20,16 +22,19 @@ class Stage:
     module: str | None
     sources: tuple[str, ...]
     outputs: tuple[str, ...]
+    methods: tuple[str, ...] = ()
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("voxelize", "voxelizer", ("voxelizer.py",), ("voxel_features", "voxel_coords")),
+    Stage("voxelize", "voxelizer", ("voxelizer.py",), ("voxel_features", "voxel_coords"), ("voxelize",)),
     Stage("index maps", None, ("index_maps.py",), ()),
-    Stage("sparse backbone", "backbone_3d", ("/sparse/", "sparse_backbone.py"), ("bev_map",)),
+    Stage("sparse backbone", "backbone_3d", ("/sparse/", "sparse_backbone.py"), ("bev_map",), ("bev_map",)),
     Stage("neck", "backbone_2d", ("tfra.py", "msfa.py", "tadp_neck.py", "second_neck.py", "layers.py"),
-          ("neck_features",)),
-    Stage("head", "dense_head", ("heads.py", "deform_conv.py"), ("cls_probs", "box_maps", "dir_maps", "iou_maps")),
-    Stage("decode", None, ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels")),
+          ("neck_features",), ("neck",)),
+    Stage("head", "dense_head", ("heads.py", "deform_conv.py"), ("cls_probs", "box_maps", "dir_maps", "iou_maps"),
+          ("head",)),
+    Stage("decode", None, ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels"),
+          ("decode", "decode_all", "_scores", "_boxes", "_per_anchor", "gather")),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 # Extra outputs of the stage-by-stage debug export, in order, after the production outputs.
@@ -43,8 +48,8 @@ def stage_of_output(output: str) -> str:
 def stage_of_stack(stack: str) -> str:
     """The stage of an exported node, from the innermost project frame of its stack trace (file and code line).
     The exporter records frames down to module ``forward`` calls, so map construction shows as the
-    ``self.index_map(x)`` line of a sparse conv; decoding lives in the detector's ``decode*`` methods, and nodes
-    with no project frame are counted as decoding too."""
+    ``self.index_map(x)`` line of a sparse conv; in the detector's own file the method names the stage; nodes
+    with no project frame at all are counted as decoding."""
     lines = stack.splitlines()
     frames = [(lines[i].strip(), lines[i + 1].strip() if i + 1 < len(lines) else "")
               for i in range(len(lines)) if lines[i].strip().startswith("File ")]
@@ -54,6 +59,9 @@ def stage_of_stack(stack: str) -> str:
         for stage in STAGES:
             if any(source in where for source in stage.sources):
                 return stage.name
-        if "detector.py" in where and "decode" in where:
-            return "decode"
+        if "detector.py" in where:
+            method = where.rsplit(" in ", 1)[-1].strip()
+            for stage in STAGES:
+                if method in stage.methods:
+                    return stage.name
     return "decode"

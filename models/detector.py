@@ -11,7 +11,7 @@ from .box_coder import apply_direction, decode_boxes
 from .config import DetectorConfig
 from .heads import HeadMaps
 from .ops import sparse as spconv
-from .sparse_backbone import VoxelBackBone8x, height_compression
+from .sparse_backbone import HeightCompression, VoxelBackBone8x
 from .voxelizer import Voxelizer
 
 __all__ = ["SingleStageDetector", "RawDetections"]
@@ -47,6 +47,7 @@ class SingleStageDetector(nn.Module):
         self.config = config
         self.voxelizer = voxelizer
         self.backbone_3d = backbone_3d
+        self.map_to_bev = HeightCompression()
         self.backbone_2d = backbone_2d
         self.dense_head = dense_head
         self.register_buffer("anchors", anchors, persistent=False)  # [H * W * A, 7]
@@ -62,7 +63,7 @@ class SingleStageDetector(nn.Module):
     def bev_map(self, features: torch.Tensor, indices: torch.Tensor, batch_size: int) -> torch.Tensor:
         """Voxel features ``[V, 4]`` at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``."""
         x = spconv.SparseConvTensor(features, indices, self.backbone_3d.sparse_shape, batch_size)
-        return height_compression(self.backbone_3d(x))
+        return self.map_to_bev(self.backbone_3d(x))
 
     def neck(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """BEV map -> (features for the head, geometric-branch features or None)."""
@@ -88,34 +89,58 @@ class SingleStageDetector(nn.Module):
         indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
         return self.head(*self.neck(self.bev_map(features, indices, 1)))
 
-    def decode_all(self, maps: HeadMaps) -> RawDetections:
-        """Head maps of batch 1 -> a box, final score and label for every anchor, in anchor order.
+    def _per_anchor(self, t: torch.Tensor, k: int) -> torch.Tensor:
+        """``[1, A * k, H, W]`` -> ``[H * W * A, k]`` (anchor order: location-major, then anchor)."""
+        return t[0].permute(1, 2, 0).reshape(self.anchors.shape[0], k)
 
-        The final score is the best class probability, IoU-rectified (CIA-SSD) when the head predicts IoU."""
-        post = self.config.post
-        num_anchors = self.anchors.shape[0]
-
-        def per_anchor(t: torch.Tensor, k: int) -> torch.Tensor:  # [1, A * k, H, W] -> [H * W * A, k]
-            return t[0].permute(1, 2, 0).reshape(num_anchors, k)
-
-        scores, labels = per_anchor(maps.cls_probs, self.num_classes).max(dim=1)
+    def _scores(self, maps: HeadMaps) -> tuple[torch.Tensor, torch.Tensor]:
+        """Final score and label of every anchor: the best class probability, IoU-rectified (CIA-SSD,
+        ``p * clamp((iou + 1) / 2, 0, 1) ** power``) when the head predicts IoU."""
+        scores, labels = self._per_anchor(maps.cls_probs, self.num_classes).max(dim=1)
         if maps.iou is not None:
-            quality = torch.clamp((per_anchor(maps.iou, 1)[:, 0] + 1) * 0.5, 0.0, 1.0)
-            scores = scores * quality ** post.iou_power
-        boxes = decode_boxes(per_anchor(maps.box, 7), self.anchors)
-        direction = per_anchor(maps.dir, post.num_dir_bins).argmax(dim=1)
-        yaw = apply_direction(boxes[:, 6], direction, post.num_dir_bins, post.dir_offset, post.dir_limit_offset)
-        return RawDetections(torch.cat([boxes[:, :6], yaw[:, None]], dim=1), scores, labels)
+            quality = torch.clamp((self._per_anchor(maps.iou, 1)[:, 0] + 1) * 0.5, 0.0, 1.0)
+            scores = scores * quality ** self.config.post.iou_power
+        return scores, labels
+
+    def _boxes(self, deltas: torch.Tensor, direction_logits: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """Residuals ``[K, 7]``, direction logits ``[K, bins]`` and anchors ``[K, 7]`` -> boxes ``[K, 7]``."""
+        post = self.config.post
+        boxes = decode_boxes(deltas, anchors)
+        yaw = apply_direction(boxes[:, 6], direction_logits.argmax(dim=1), post.num_dir_bins, post.dir_offset,
+                              post.dir_limit_offset)
+        return torch.cat([boxes[:, :6], yaw[:, None]], dim=1)
+
+    def decode_all(self, maps: HeadMaps) -> RawDetections:
+        """Head maps of batch 1 -> a box, final score and label for every anchor, in anchor order."""
+        scores, labels = self._scores(maps)
+        bins = self.config.post.num_dir_bins
+        boxes = self._boxes(self._per_anchor(maps.box, 7), self._per_anchor(maps.dir, bins), self.anchors)
+        return RawDetections(boxes, scores, labels)
 
     def decode(self, maps: HeadMaps) -> RawDetections:
-        """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first."""
+        """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first.
+
+        Only the selected anchors are decoded: their residuals and direction logits are gathered straight from
+        the ``[A * k, H, W]`` maps (channel ``a * k + j`` at location ``hw`` for anchor ``hw * A + a``), so no
+        map is re-laid out whole; the boxes are those of :meth:`decode_all` at the same anchors."""
         post = self.config.post
-        every = self.decode_all(maps)
-        top_scores, top = torch.topk(every.scores, min(post.pre_nms_top_k, every.scores.shape[0]))
+        scores, labels = self._scores(maps)
+        top_scores, top = torch.topk(scores, min(post.pre_nms_top_k, scores.shape[0]))
         keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
         top = top.index_select(0, keep)
-        return RawDetections(every.boxes.index_select(0, top), top_scores.index_select(0, keep),
-                          every.labels.index_select(0, top))
+        locations = maps.box.shape[-2] * maps.box.shape[-1]
+        per_location = self.anchors.shape[0] // locations
+        location = top // per_location  # non-negative: plain integer division
+        anchor = top - location * per_location
+
+        def gather(t: torch.Tensor, k: int) -> torch.Tensor:  # [1, A * k, H, W] -> [K, k] at the top anchors
+            channel = anchor[:, None] * k + torch.arange(k, device=t.device)  # [K, k]
+            flat_index = (channel * locations + location[:, None]).reshape(-1)
+            return t.reshape(-1).index_select(0, flat_index).reshape(-1, k)
+
+        boxes = self._boxes(gather(maps.box, 7), gather(maps.dir, post.num_dir_bins),
+                            self.anchors.index_select(0, top))
+        return RawDetections(boxes, top_scores.index_select(0, keep), labels.index_select(0, top))
 
     def predict(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """points (Tensor[N, 4]: x, y, z, reflectance) -> boxes [M, 7], scores [M], labels [M].

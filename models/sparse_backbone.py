@@ -10,7 +10,7 @@ from torch import nn
 from .config import SparseBackboneConfig
 from .ops import sparse as spconv
 
-__all__ = ["VoxelBackBone8x", "height_compression", "sparse_shape"]
+__all__ = ["VoxelBackBone8x", "HeightCompression", "height_compression", "sparse_shape"]
 
 
 def _block(in_channels, out_channels, kernel_size, indice_key, stride=1, padding=0, kind="subm"):
@@ -85,3 +85,11 @@ def height_compression(x: spconv.SparseConvTensor) -> torch.Tensor:
     dense = x.dense()
     batch, channels, depth, height, width = dense.shape
     return dense.view(batch, channels * depth, height, width)
+
+
+class HeightCompression(nn.Module):
+    """:func:`height_compression` as a module (OpenPCDet's ``map_to_bev_module``; no parameters). Being a module
+    puts its scatter in the exporter's stack traces, so a profile counts it in the sparse backbone."""
+
+    def forward(self, x: spconv.SparseConvTensor) -> torch.Tensor:
+        return height_compression(x)

@@ -66,3 +66,26 @@ def test_anchor_per_class_order():
     grid = anchors.view(2, 2, 3, 7)
     assert grid[0, 0, 2, 3].item() == pytest.approx(0.8)
     assert grid[0, 0, 2, 2].item() == pytest.approx(-0.6 + 1.73 / 2)
+
+
+def test_decode_decodes_the_top_anchors_exactly_as_decode_all():
+    """decode() gathers only the selected anchors from the maps; its boxes must be decode_all()'s, bit for bit."""
+    from tadp.models import build_model
+    from tadp.models.heads import HeadMaps
+
+    model = build_model("tiny")
+    height, width = model.config.bev_shape
+    per_location = model.anchors.shape[0] // (height * width)
+    g = torch.Generator().manual_seed(0)
+    maps = HeadMaps(torch.rand(1, per_location, height, width, generator=g),
+                    torch.randn(1, per_location * 7, height, width, generator=g) * 0.3,
+                    torch.randn(1, per_location * 2, height, width, generator=g),
+                    torch.rand(1, per_location, height, width, generator=g) * 2 - 1)
+    every = model.decode_all(maps)
+    top = model.decode(maps)
+    expected_scores, order = torch.topk(every.scores, model.config.post.pre_nms_top_k)
+    kept = expected_scores >= model.config.post.score_threshold
+    assert 0 < len(top.scores) == int(kept.sum())
+    torch.testing.assert_close(top.scores, expected_scores[kept], rtol=0, atol=0)
+    torch.testing.assert_close(top.boxes, every.boxes[order[kept]], rtol=0, atol=0)
+    torch.testing.assert_close(top.labels, every.labels[order[kept]], rtol=0, atol=0)
