@@ -33,11 +33,11 @@ class OnnxBackend:
 
     name = "onnxruntime"
 
-    def __init__(self, path: str | Path, threads: int | None = None):
+    def __init__(self, path: str | Path, threads: int | None = None, memory_arena: bool = True):
         self.path = Path(path)
         data = self.path.read_bytes()
         self.sha256 = hashlib.sha256(data).hexdigest()
-        self.session = create_session(data, threads)
+        self.session = create_session(data, threads, memory_arena=memory_arena)
         check_contract(self.session)
         self.metadata = ModelMetadata.from_props(self.session.get_modelmeta().custom_metadata_map)
         self.post = self.metadata.post
@@ -57,10 +57,11 @@ class Detector(Pipeline):
 
     Args:
         path: the ONNX file. threads: onnxruntime intra-op threads (None: onnxruntime's default).
+        memory_arena: onnxruntime's CPU memory arena (see :func:`tadp.runtime.session.create_session`).
     """
 
-    def __init__(self, path: str | Path, threads: int | None = None):
-        super().__init__(OnnxBackend(path, threads))
+    def __init__(self, path: str | Path, threads: int | None = None, memory_arena: bool = True):
+        super().__init__(OnnxBackend(path, threads, memory_arena))
 
     @property
     def path(self) -> Path:

@@ -20,3 +20,5 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(4, ge=1, description="detect requests at once; more get 503 with Retry-After")
     api_key: str | None = Field(None, description="when set, /detect and /v1/model need header X-API-Key")
     graceful_shutdown_s: float = Field(30.0, ge=0, description="time in-flight requests get to finish on stop")
+    memory_arena: bool = Field(False, description="onnxruntime's CPU memory arena: off returns each request's "
+                               "buffers, so the resident memory follows the load instead of the largest cloud seen")

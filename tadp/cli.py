@@ -193,7 +193,7 @@ def _load_for_serving(settings, explicit_path: bool):
     if path.is_dir():
         raise _Refusal(f"{path} is a folder, not an ONNX file")
     try:
-        return Detector(path, threads=settings.threads)
+        return Detector(path, threads=settings.threads, memory_arena=settings.memory_arena)
     except ContractError as error:
         raise _Refusal(f"{path} is not a tadp detector: its interface breaks the contract ({error})") from error
     except OSError as error:

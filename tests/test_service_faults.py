@@ -35,6 +35,12 @@ def errors_counted(client, cause: str) -> float:
     return 0.0
 
 
+def test_the_service_session_returns_memory_after_each_request(served):
+    app, _ = served  # TADP_MEMORY_ARENA defaults to off: steady-state memory follows the load (README figures)
+    assert app.state.tadp.detector.session.get_session_options().enable_cpu_mem_arena is False
+    assert Settings(memory_arena=True).memory_arena is True
+
+
 def test_openapi_documents_every_registered_format_and_an_optional_body(served):
     _, client = served
     body = client.get("/openapi.json").json()["paths"]["/detect"]["post"]["requestBody"]
