@@ -13,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .cloud_formats.raw_bin import read_bin
+
 __all__ = ["Calibration", "KittiObject", "read_labels", "write_labels", "labels_text", "format_label",
-           "camera_to_lidar_boxes", "lidar_to_camera_boxes", "fov_mask", "difficulty", "boxes_2d_from_lidar", "read_points",
-           "IMAGE_SIZE", "DIFFICULTY_NAMES"]
+           "camera_to_lidar_boxes", "lidar_to_camera_boxes", "fov_mask", "difficulty", "boxes_2d_from_lidar",
+           "read_points", "IMAGE_SIZE", "DIFFICULTY_NAMES"]
 
 IMAGE_SIZE = (1242, 375)  # (width, height) of image_2 for the 2011_09_26 recordings
 DIFFICULTY_NAMES = ("Easy", "Moderate", "Hard")
@@ -222,6 +224,4 @@ def difficulty(obj: KittiObject) -> int:
 
 def read_points(path: str | Path) -> np.ndarray:
     """A KITTI velodyne ``.bin``: ``[N, 4]`` float32 (x, y, z, reflectance)."""
-    from .cloud_formats import DecodeLimits, read_bin
-
-    return read_bin(Path(path).read_bytes(), DecodeLimits())
+    return read_bin(Path(path).read_bytes())
