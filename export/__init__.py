@@ -1,1 +1,1 @@
-"""torch -> ONNX: the exporter, the parity check, and the op-layer benchmark. The model never imports this."""
+"""torch -> ONNX: the adapters, the exporter and the parity check. The model never imports this."""

@@ -1,1 +1,2 @@
-"""The onnxruntime backend and the numpy pre- and post-processing around it. Nothing here imports torch."""
+"""The onnxruntime backend: session set-up, the file's contract and metadata, and ``Detector`` (that backend in the
+shared pipeline of ``tadp.core.pipeline``). Nothing here imports torch."""
