@@ -213,6 +213,10 @@ def _serve(args: argparse.Namespace) -> int:
                                    ("threads", args.threads)) if v is not None}
     try:
         settings = Settings(**overrides)
+        if not settings.memory_arena:
+            from tadp.service.memory import return_large_buffers_to_the_os
+
+            return_large_buffers_to_the_os()
         detector = _load_for_serving(settings, explicit_path=args.onnx is not None)
     except (_Refusal, ValueError) as error:  # pydantic's ValidationError is a ValueError
         if args.debug:

@@ -39,6 +39,10 @@ def test_the_service_session_returns_memory_after_each_request(served):
     app, _ = served  # TADP_MEMORY_ARENA defaults to off: steady-state memory follows the load (README figures)
     assert app.state.tadp.detector.session.get_session_options().enable_cpu_mem_arena is False
     assert Settings(memory_arena=True).memory_arena is True
+    code = ("from tadp.service.memory import return_large_buffers_to_the_os as f\n"
+            "assert f(), 'mallopt refused'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr  # glibc here: tadp serve fixes the mmap threshold
 
 
 def test_openapi_documents_every_registered_format_and_an_optional_body(served):

@@ -51,7 +51,8 @@ def test_reader_boxes_hold_the_points_the_labels_imply(kitti_dir):
 
 
 def test_dataset_fov_crop_difficulty_and_ignored_classes(kitti_dir):
-    dataset = KittiDataset(kitti_dir, similar={"Car": ("Van", "Truck")})
+    # Every labelled car, rated or not (the difficulty rule has its own test in test_training_rules.py).
+    dataset = KittiDataset(kitti_dir, similar={"Car": ("Van", "Truck")}, rated_only=False)
     sample = dataset[dataset.frames.index("000001")]
     assert len(sample.points) < len(load_frame(kitti_dir, "000001")) / 3  # camera FOV only
     assert len(sample.gt_boxes) == 1 and len(sample.ignore_boxes) == 1  # the Truck is ignored, not negative
