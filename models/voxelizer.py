@@ -45,8 +45,11 @@ class Voxelizer(nn.Module):
             raise ValueError(f"points must be [N, 4] (x, y, z, reflectance), got {tuple(points.shape)}")
         points = points[:, :4]
         xyz = points[:, :3]
-        inside = ((xyz >= self.low) & (xyz < self.high)).all(dim=1)  # NaN compares false: dropped here
-        inside = inside & torch.isfinite(points[:, 3])
+        # Per axis on [N] columns (not .all() over [N, 3], which exports as a Cast and a ReduceMin).
+        # NaN compares false: dropped here.
+        inside = torch.isfinite(points[:, 3])
+        for axis in range(3):
+            inside = inside & (xyz[:, axis] >= self.low[axis]) & (xyz[:, axis] < self.high[axis])
         points = points.index_select(0, torch.nonzero(inside).squeeze(1))
         num_points = points.shape[0]
         # Offsets are >= 0 here, so truncation is floor; the clamp guards the rounding at the upper edge.
@@ -64,14 +67,14 @@ class Voxelizer(nn.Module):
         slot = column_id.index_select(0, column) * size_z + cell[:, 2]  # one slot per (column, z) voxel
 
         order = torch.arange(num_points, device=points.device)
-        first = torch.zeros(columns.shape[0] * size_z, dtype=torch.long, device=points.device) + num_points
+        first = torch.full((columns.shape[0] * size_z,), num_points, dtype=torch.long, device=points.device)
         first = first.scatter_reduce(0, slot, order, reduce="amin")
         # A point is its voxel's first exactly when it is the minimum of its slot; NonZero then lists the voxels
         # in order of first appearance.
         first_points = torch.nonzero(first.index_select(0, slot) == order).squeeze(1)[: self.max_voxels]
         num_voxels = first_points.shape[0]
         dropped = num_voxels  # id of a spare voxel that collects points of voxels past the cap
-        voxel_of_slot = torch.zeros_like(first) + dropped
+        voxel_of_slot = torch.full_like(first, dropped)
         voxel_of_slot = voxel_of_slot.index_put((slot.index_select(0, first_points),),
                                                 torch.arange(num_voxels, device=points.device))
         voxel_of_point = voxel_of_slot.index_select(0, slot)
@@ -82,7 +85,7 @@ class Voxelizer(nn.Module):
         taken = torch.zeros(num_points, dtype=torch.bool, device=points.device)
         for _ in range(self.config.max_points_per_voxel):
             candidate = torch.where(taken, num_points, order)
-            pick = torch.zeros(num_voxels + 1, dtype=torch.long, device=points.device) + num_points
+            pick = torch.full((num_voxels + 1,), num_points, dtype=torch.long, device=points.device)
             pick = pick.scatter_reduce(0, voxel_of_point, candidate, reduce="amin")
             sums = sums + padded.index_select(0, pick)
             counts = counts + (pick < num_points).to(points.dtype)

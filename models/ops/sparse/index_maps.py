@@ -160,7 +160,7 @@ def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size
     column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device)
     column_of_cell = column_of_cell.index_put((columns,), torch.arange(1, num_columns + 1, device=idx.device))
     slot = column_of_cell.index_select(0, cell) * depth + idx[:, 1] + low[0]
-    row_of_column_z = torch.zeros((num_columns + 1) * depth, dtype=torch.long, device=idx.device) + num_sites
+    row_of_column_z = torch.full(((num_columns + 1) * depth,), num_sites, dtype=torch.long, device=idx.device)
     row_of_column_z = row_of_column_z.index_put((slot,), torch.arange(num_sites, device=idx.device))
     return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high))
 
@@ -254,7 +254,7 @@ def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size:
     y = rest - (rest // height) * height - 1
     b = rest // height
     out_indices = torch.stack([b, z, y, x], dim=1).int()
-    row_of_column_z = torch.zeros(num_slots, dtype=torch.long, device=device) + num_out
+    row_of_column_z = torch.full((num_slots,), num_out, dtype=torch.long, device=device)
     row_of_column_z = row_of_column_z.index_put((out_slots,), torch.arange(num_out, device=device))
     table = SiteTable(column_of_cell[:num_cells], row_of_column_z, (1, 1, 1), (depth, height, width), batch_size,
                       (1, 1, 1))
