@@ -13,12 +13,59 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["serve_and_load"]
+__all__ = ["serve_and_load", "wait_until_ready", "resident_mb"]
 
 
-def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: int) -> dict:
+def wait_until_ready(base: str, timeout_s: float = 120) -> bool:
+    """Poll ``GET /readyz`` until it answers 200 (True) or ``timeout_s`` passes (False)."""
     import httpx
 
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        try:
+            if httpx.get(base + "/readyz", timeout=2).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    return False
+
+
+def resident_mb(pid: int, field: str = "VmRSS") -> float:
+    """A process's resident memory (``VmRSS``) or its peak (``VmHWM``), in MB, from /proc."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no {field} for process {pid}")
+
+
+def _post_all(base: str, bodies: list[bytes], clients: int) -> list[float]:
+    """``clients`` threads post their share of ``bodies``; latencies in ms."""
+    import httpx
+
+    latencies: list[float] = []
+
+    def client(share):
+        with httpx.Client(timeout=300) as c:
+            for body in share:
+                start = time.perf_counter()
+                r = c.post(base + "/detect", content=body, headers={"Content-Type": "application/octet-stream"})
+                latencies.append((time.perf_counter() - start) * 1e3)
+                assert r.status_code == 200, r.text
+
+    workers = [threading.Thread(target=client, args=(bodies[i::clients],)) for i in range(clients)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    return latencies
+
+
+def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: int,
+                   mixed: list[np.ndarray] = (), mixed_rounds: int = 3) -> dict:
+    """Latency at 1 / 2 / 4 clients posting ``frame`` ``requests`` times each, and the peak RSS; then, if
+    ``mixed`` clouds are given, ``mixed_rounds`` rounds of 4 clients posting each of them 4 times, with the
+    resident memory after each round (the steady state of a service under mixed cloud sizes)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -27,56 +74,26 @@ def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: in
     process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
-    peak = [0.0]
-    stop = threading.Event()
-
-    def watch():
-        while not stop.is_set():
-            try:
-                for line in Path(f"/proc/{process.pid}/status").read_text().splitlines():
-                    if line.startswith("VmHWM:"):
-                        peak[0] = int(line.split()[1]) / 1024
-            except OSError:
-                pass
-            time.sleep(0.2)
-
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            try:
-                if httpx.get(base + "/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.5)
-        else:
+        if not wait_until_ready(base):
             raise RuntimeError("the benchmark server did not become ready")
-        threading.Thread(target=watch, daemon=True).start()
-        body = frame.tobytes()
         results = {}
         for clients in (1, 2, 4):
-            latencies: list[float] = []
-
-            def client():
-                with httpx.Client(timeout=300) as c:
-                    for _ in range(requests):
-                        start = time.perf_counter()
-                        r = c.post(base + "/detect", content=body, headers={"Content-Type": "application/octet-stream"})
-                        latencies.append((time.perf_counter() - start) * 1e3)
-                        assert r.status_code == 200, r.text
-
             start = time.perf_counter()
-            workers = [threading.Thread(target=client) for _ in range(clients)]
-            for w in workers:
-                w.start()
-            for w in workers:
-                w.join()
+            latencies = _post_all(base, [frame.tobytes()] * (requests * clients), clients)
             elapsed = time.perf_counter() - start
             q = np.percentile(latencies, [50, 95, 99])
             results[str(clients)] = {"p50_ms": q[0], "p95_ms": q[1], "p99_ms": q[2],
                                      "requests_per_s": len(latencies) / elapsed}
-        results["peak_rss_mb"] = peak[0]
+        if len(mixed):
+            bodies = [cloud.tobytes() for cloud in mixed] * 4
+            results["mixed_requests_per_round"] = len(bodies)
+            results["mixed_rss_mb"] = []
+            for _ in range(mixed_rounds):
+                _post_all(base, bodies, 4)
+                results["mixed_rss_mb"].append(resident_mb(process.pid))
+        results["peak_rss_mb"] = resident_mb(process.pid, "VmHWM")
         return results
     finally:
-        stop.set()
         process.terminate()
         process.wait(timeout=60)

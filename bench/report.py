@@ -34,10 +34,15 @@ def to_markdown(report: dict) -> str:
                          f"{gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
     if "service" in report:
         s = report["service"]
-        lines += ["", f"Service (real uvicorn process, one frame per request; peak RSS {s['peak_rss_mb']:.0f} MB):",
+        lines += ["", f"Service (real uvicorn process, one frame per request, default settings; peak RSS "
+                      f"{s['peak_rss_mb']:.0f} MB):",
                   "", "| clients | p50 ms | p95 ms | p99 ms | requests/s |", "|---|---|---|---|---|"]
         for clients in ("1", "2", "4"):
             c = s[clients]
             lines.append(f"| {clients} | {c['p50_ms']:.0f} | {c['p95_ms']:.0f} | {c['p99_ms']:.0f} | "
                          f"{c['requests_per_s']:.2f} |")
+        if "mixed_rss_mb" in s:
+            lines += ["", f"Resident memory after each round of {s['mixed_requests_per_round']} requests from 4 "
+                          f"clients over mixed cloud sizes (every frame whole, halved, at a tenth): "
+                          + " / ".join(f"{mb:.0f}" for mb in s["mixed_rss_mb"]) + " MB."]
     return "\n".join(lines)

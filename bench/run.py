@@ -92,5 +92,10 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             rows[name] = row
         report["clouds"] = rows
         if service_requests:
-            report["service"] = serve_and_load(production, frame_points, threads, service_requests)
+            # Mixed sizes for the memory phase: every real frame whole, halved and at a tenth.
+            rng = np.random.default_rng(0)
+            mixed = [points[rng.permutation(len(points))[:int(len(points) * share)]]
+                     for points in frames.values() for share in (1.0, 0.5, 0.1)]
+            report["service"] = serve_and_load(production, frame_points, threads, service_requests, mixed,
+                                               mixed_rounds=1 if quick else 3)
     return report

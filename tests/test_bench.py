@@ -28,5 +28,6 @@ def test_quick_benchmark(kitti_dir):
         s = service[clients]
         assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] and s["requests_per_s"] > 0
     assert service["peak_rss_mb"] > 50
+    assert len(service["mixed_rss_mb"]) == 1 and 50 < service["mixed_rss_mb"][0] <= service["peak_rss_mb"]
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table

@@ -13,12 +13,12 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from tadp.bench.load import resident_mb, wait_until_ready
 from tadp.service.app import create_app
 from tadp.service.settings import Settings
 from cloud_samples import lzf_literals, pcd_header
@@ -223,29 +223,13 @@ def server(shipped_onnx):
                TADP_MAX_CONCURRENCY="4", TADP_LOG="warning")
     process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT)
-    import httpx
-
     base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        try:
-            if httpx.get(base + "/readyz", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.5)
-    else:
+    if not wait_until_ready(base):
         process.kill()
         pytest.fail("the server did not become ready: " + process.stdout.read().decode()[-2000:])
     yield base, process
     process.terminate()
     process.wait(timeout=60)
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError("no VmRSS")
 
 
 def test_concurrent_clients_match_sequential(server, kitti_dir):
@@ -290,7 +274,7 @@ def test_memory_stays_flat(server, kitti_dir):
     with httpx.Client(timeout=120) as c:
         for _ in range(20):  # warm the allocator
             c.post(base + "/detect", content=frame.tobytes(), headers=OCTET)
-        before = rss_mb(process.pid)
+        before = resident_mb(process.pid)
         for i in range(200):
             if i % 5 == 4:
                 r = c.post(base + "/detect", content=b"\0" * 18, headers=OCTET)  # rejected
@@ -298,6 +282,6 @@ def test_memory_stays_flat(server, kitti_dir):
                 continue
             cloud = frame[rng.choice(len(frame), int(rng.integers(1, len(frame))), replace=False)]
             assert c.post(base + "/detect", content=cloud.tobytes(), headers=OCTET).status_code == 200
-        after = rss_mb(process.pid)
+        after = resident_mb(process.pid)
     print(f"resident memory {before:.0f} MB -> {after:.0f} MB over 200 requests")
     assert after - before < 50
