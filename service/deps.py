@@ -1,4 +1,5 @@
-"""The app's shared state and the dependencies routes declare: settings, the detector, the API key."""
+"""The app's shared state (settings, metrics, the detector) and the dependencies routes declare: the state, the
+detector, the API key."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from .errors import ApiError
 from .metrics import Metrics
 from .settings import Settings
 
-__all__ = ["AppState", "get_state", "get_settings", "get_detector", "require_api_key"]
+__all__ = ["AppState", "get_state", "get_detector", "require_api_key"]
 
 
 @dataclass
@@ -29,10 +30,6 @@ class AppState:
 
 def get_state(request: Request) -> AppState:
     return request.app.state.tadp
-
-
-def get_settings(state: AppState = Depends(get_state)) -> Settings:
-    return state.settings
 
 
 def get_detector(state: AppState = Depends(get_state)) -> Detector:

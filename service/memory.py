@@ -4,8 +4,8 @@ and glibc then decides whether freed memory goes back to the OS.
 glibc serves large allocations with mmap (returned on free) only above a threshold that it raises, up to 32 MB,
 each time such a block is freed. After a few requests every buffer of a detection is below the raised threshold,
 comes from the heap, and stays resident when freed: the service's RSS grows with the largest mix of concurrent
-clouds it has seen. Fixing the threshold keeps large buffers on mmap. Measured on the shipped model, 4 clients
-over mixed cloud sizes: steady-state RSS 198 MB with it, 436 MB without (and 844 MB with the arena on)."""
+clouds it has seen. Fixing the threshold keeps large buffers on mmap. ``make bench`` measures the resident
+memory after rounds of mixed-size requests from 4 clients (the README's figures)."""
 
 from __future__ import annotations
 

@@ -269,8 +269,9 @@ def _bench(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from tadp.core.cloud_formats import FORMATS
+    from tadp.core.cloud_formats import suffixes as format_suffixes
 
-    suffixes = ", ".join(s for f in FORMATS for s in f.suffixes)
+    suffixes = ", ".join(format_suffixes())
     parser = argparse.ArgumentParser(prog="tadp", description=__doc__)
     parser.add_argument("--version", action="version", version=f"tadp {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
