@@ -363,7 +363,7 @@ def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, classes=("Car",),
 def evaluate_frames(root: str | Path, predictions: dict, frames: list[str], class_names) -> dict:
     """Evaluate LiDAR-frame predictions ``{frame: (boxes [M, 7], scores [M], labels [M])}`` against a
     KITTI-format folder's labels; returns Car (first class) BEV and 3-D AP40 at the strict overlap, Moderate."""
-    from .labels_out import lidar_predictions_to_objects
+    from .labels import lidar_predictions_to_objects
     from .kitti import Calibration
 
     root = Path(root)

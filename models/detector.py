@@ -73,15 +73,19 @@ class SingleStageDetector(nn.Module):
     def head(self, features: torch.Tensor, geometric: torch.Tensor | None) -> HeadMaps:
         return self.dense_head(features, geometric)
 
-    def forward(self, clouds: list[torch.Tensor]) -> HeadMaps:
-        """Training forward: a batch of clouds (each ``[N_i, 4]``) -> raw head maps with batch ``len(clouds)``."""
+    def forward(self, clouds: list[torch.Tensor],
+                memory_format: torch.memory_format = torch.contiguous_format) -> HeadMaps:
+        """Training forward: a batch of clouds (each ``[N_i, 4]``) -> raw head maps with batch ``len(clouds)``.
+
+        ``memory_format=torch.channels_last`` lays the BEV map out channels-last for the dense 2-D part (with its
+        weights converted likewise, what oneDNN's bf16 kernels want); the values are the same."""
         features, indices = [], []
         for b, points in enumerate(clouds):
             f, coords = self.voxelize(points)
             features.append(f)
             indices.append(torch.cat([torch.full_like(coords[:, :1], b), coords], dim=1))
         bev = self.bev_map(torch.cat(features), torch.cat(indices), len(clouds))
-        return self.head(*self.neck(bev))
+        return self.head(*self.neck(bev.contiguous(memory_format=memory_format)))
 
     def maps_for_points(self, points: torch.Tensor) -> HeadMaps:
         """Head maps of one cloud (batch 1), without decoding."""

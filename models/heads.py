@@ -34,6 +34,14 @@ class HeadMaps:
     iou: torch.Tensor | None = None
 
 
+def _float32(*maps: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The head's raw maps in float32. Under bf16 autocast (training) the convolutions return bfloat16, whose
+    8-bit mantissa rounds a probability of 1 - 1e-6 to 1 and the focal loss to infinity; the final sigmoids,
+    the deformable sampling offsets and the losses are computed in float32. A float32 graph (export) is
+    unchanged: the dtype is known at trace time, so no cast is recorded."""
+    return tuple(m if m.dtype == torch.float32 else m.float() for m in maps)
+
+
 class AnchorHeadSingle(nn.Module):
     """SECOND's head: 1x1 convs ``conv_cls``, ``conv_box``, ``conv_dir_cls`` (OpenPCDet names)."""
 
@@ -46,7 +54,8 @@ class AnchorHeadSingle(nn.Module):
         nn.init.normal_(self.conv_box.weight, std=0.001)
 
     def forward(self, x: torch.Tensor, geometric: torch.Tensor | None = None) -> HeadMaps:
-        return HeadMaps(torch.sigmoid(self.conv_cls(x)), self.conv_box(x), self.conv_dir_cls(x))
+        cls, box, direction = _float32(self.conv_cls(x), self.conv_box(x), self.conv_dir_cls(x))
+        return HeadMaps(torch.sigmoid(cls), box, direction)
 
 
 class TADH(nn.Module):
@@ -114,7 +123,8 @@ class TADH(nn.Module):
                 deform.bias.zero_()
 
     def forward(self, x: torch.Tensor, geometric: torch.Tensor | None = None) -> HeadMaps:
-        p_cls, p_box, p_dir, p_iou = self.conv_cls(x), self.conv_box(x), self.conv_dir_cls(x), self.conv_iou(x)
+        p_cls, p_box, p_dir, p_iou = _float32(self.conv_cls(x), self.conv_box(x), self.conv_dir_cls(x),
+                                              self.conv_iou(x))
         stack = []
         h = x
         for layer in self.perception_stack:
@@ -125,9 +135,8 @@ class TADH(nn.Module):
             if geometric is None:
                 raise ValueError("this TADH uses height attention: pass the geometric-branch features")
             dmap = dmap * (1 + torch.sigmoid(self.height_attention(geometric)))
-        d_cls, d_box, d_iou = self.fc_cls(dmap), self.fc_box(dmap), self.fc_iou(dmap)
+        d_cls, d_box, d_iou = _float32(self.fc_cls(dmap), self.fc_box(dmap), self.fc_iou(dmap))
         cls_probs = torch.exp(0.5 * (F.logsigmoid(p_cls) + F.logsigmoid(d_cls)))
-        box = self.deform_box(p_box, d_box)
-        direction = self.deform_dir(p_dir, d_box)
+        box, direction = _float32(self.deform_box(p_box, d_box), self.deform_dir(p_dir, d_box))
         iou = 0.5 * (d_iou + p_iou)
         return HeadMaps(cls_probs, box, direction, iou)

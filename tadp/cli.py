@@ -14,6 +14,25 @@ def _bench_ops(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def _bench_train(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.bench.training import compare_precisions, to_markdown
+
+    report = compare_precisions(args.preset, args.data, steps=args.steps, threads=args.threads,
+                                gt_sampling=args.gt_sampling, window=args.window)
+    markdown = to_markdown(report)
+    print(markdown)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown + "\n")
+    return 0
+
+
 def _default_frame() -> str | None:
     import os
     from pathlib import Path
@@ -63,8 +82,9 @@ def _train(args: argparse.Namespace) -> int:
 
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
                          lr_decay_every=args.lr_decay_every, seed=args.seed, threads=args.threads,
-                         max_minutes=args.max_minutes, val_frames=args.val_frames)
-    train(args.preset, args.data, args.out, config, resume=args.resume)
+                         max_minutes=args.max_minutes, val_frames=args.val_frames, precision=args.precision,
+                         gt_sampling_target=args.gt_sampling, max_steps=args.max_steps)
+    train(args.preset, args.data, args.out, config, resume=args.resume, val_data=args.val)
     return 0
 
 
@@ -283,6 +303,18 @@ def build_parser() -> argparse.ArgumentParser:
     bench_ops.add_argument("--repeat", type=int, default=10, help="timed runs per contender (median reported)")
     bench_ops.set_defaults(run=_bench_ops)
 
+    bench_train = commands.add_parser(
+        "bench-train", help="training throughput and loss curves, fp32 against bf16, on the same batches")
+    bench_train.add_argument("--preset", default=DEFAULT_PRESET)
+    bench_train.add_argument("--data", required=True, help="training folder (KITTI format; synthetic)")
+    bench_train.add_argument("--steps", type=int, default=200, help="optimizer steps per precision")
+    bench_train.add_argument("--window", type=int, default=50, help="steps per loss-mean window")
+    bench_train.add_argument("--threads", type=int, default=1)
+    bench_train.add_argument("--gt-sampling", type=int, default=15)
+    bench_train.add_argument("--json", default=None)
+    bench_train.add_argument("--markdown", default=None)
+    bench_train.set_defaults(run=_bench_train)
+
     info = commands.add_parser("info", help="parameters and FLOPs per stage of a preset, on a real frame")
     info.add_argument("--preset", default="tadp_kitti_car")
     info.add_argument("--checkpoint", default=None, help=".safetensors or OpenPCDet .pth (weights only)")
@@ -371,7 +403,15 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--threads", type=int, default=1)
     train.add_argument("--max-minutes", type=float, default=None, help="stop and save after this much time")
-    train.add_argument("--val-frames", type=int, default=0, help="hold out the last N frames for validation AP")
+    train.add_argument("--max-steps", type=int, default=None,
+                       help="stop and save once this many steps are done in all (resumed runs included)")
+    train.add_argument("--val", default=None, help="validation folder (KITTI format): AP after every epoch")
+    train.add_argument("--val-frames", type=int, default=0,
+                       help="with --val: its first N frames (0: all); without: hold out the last N of --data")
+    train.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
+                       help="bf16: forward under bfloat16 autocast (AMX), float32 weights, losses and optimizer")
+    train.add_argument("--gt-sampling", type=int, default=15,
+                       help="paste objects from other training frames up to this many per frame (0: off)")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
     train.set_defaults(run=_train)
     return parser

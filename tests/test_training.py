@@ -144,7 +144,8 @@ def test_tiny_training_loss_falls(tmp_path):
     from tadp.models.training.train import TrainConfig, train
 
     write_dataset(tmp_path / "data", 4, seed=11, progress=False)
-    config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2)
+    # bf16 (the default) must learn too; no pasted objects, so the frames it learns are the frames it is scored on.
+    config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2, gt_sampling_target=0)
     logs = []
     last = train("tiny", tmp_path / "data", tmp_path / "run", config, progress=False, log=logs.append)
     import json
@@ -170,3 +171,55 @@ def test_tiny_training_loss_falls(tmp_path):
         return compute_losses(model, maps, samples, config.weights)["total"].item()
 
     assert loss_of(build_model("tiny", last)) < 0.85 * loss_of(build_model("tiny", seed=0))
+
+
+def _synthetic_batch(tmp_path, frames=2):
+    from tadp.models.training.dataset import KittiDataset
+
+    write_dataset(tmp_path / "batch", frames, seed=5, progress=False)
+    dataset = KittiDataset(tmp_path / "batch")
+    return [dataset[i] for i in range(frames)]
+
+
+def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
+    """The shipped preset under bf16 autocast (channels-last 2-D part): float32 head maps, finite losses within
+    a few per cent of the fp32 losses from the same weights on the same batch, and finite gradients."""
+    from tadp.models import build_model
+    from tadp.models.training.train import _channels_last, compute_losses
+
+    samples = _synthetic_batch(tmp_path)
+    clouds = [torch.from_numpy(s.points) for s in samples]
+    model = build_model("tadp_lite_kitti_car", seed=0).train()
+    reference = compute_losses(model, model(clouds), samples, model_weights := __import__(
+        "tadp.models.training.losses", fromlist=["LossWeights"]).LossWeights())
+    _channels_last(model)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        maps = model(clouds, memory_format=torch.channels_last)
+    assert all(t.dtype == torch.float32 for t in (maps.cls_probs, maps.box, maps.dir, maps.iou))
+    losses = compute_losses(model, maps, samples, model_weights)
+    for key in ("cls", "box", "dir", "iou", "giou", "total"):
+        assert torch.isfinite(losses[key]), key
+        assert abs(losses[key].item() - reference[key].item()) <= 0.05 * abs(reference[key].item()) + 1e-3, key
+    losses["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):
+    """Stopped after one step (mid-epoch) and resumed to three, the weights equal a straight three-step run:
+    the optimizer moments, the position in the epoch and each batch's augmentation are restored."""
+    from safetensors.torch import load_file
+
+    from tadp.models.training.train import TrainConfig, train
+
+    write_dataset(tmp_path / "data", 8, seed=3, progress=False)
+    base = dict(epochs=2, batch_size=2, threads=1, precision="fp32", gt_sampling_target=4)
+    straight = train("tiny", tmp_path / "data", tmp_path / "straight", TrainConfig(max_steps=3, **base),
+                     progress=False, log=lambda *_: None)
+    train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=1, **base), progress=False,
+          log=lambda *_: None)
+    split = train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=3, **base), resume=True,
+                  progress=False, log=lambda *_: None)
+    a, b = load_file(str(straight)), load_file(str(split))
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)

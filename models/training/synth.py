@@ -1,7 +1,7 @@
 """Synthetic LiDAR scenes written in the KITTI object format (velodyne/, label_2/, calib/).
 
 A 64-beam spinning LiDAR with HDL-64E geometry (two blocks of 32 lasers, +2 to -8.33 and -8.83 to -24.9
-degrees; mounted 1.73 m above the road; 0.08 degree azimuth step over the front half-turn) is ray-cast against a
+degrees; mounted 1.73 m above the road; 0.14 degree azimuth step over the front half-turn) is ray-cast against a
 street: a gently sloped road, kerbs and sidewalks, building walls, poles, trees and bushes, parked rows and
 traffic of cars built from a body, a cabin and four wheels (rays pass under the body between the wheels),
 vans, pedestrians and cyclists. Range noise, dropout (more at range and on glass) and intensity per material
@@ -24,7 +24,9 @@ from tadp.core.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, came
 
 __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "SceneObject"]
 
-SYNTH_VERSION = "2"  # 2: a car is labelled by the points inside its box as read back from the label file
+# 2: a car is labelled by the points inside its box as read back from the label file.
+# 3: the azimuth step and the ground's reflectance measured against real KITTI scans (``tadp scan-stats``).
+SYNTH_VERSION = "3"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
 
@@ -40,7 +42,9 @@ KITTI_CALIBRATION = Calibration(
 )
 
 ELEVATIONS = np.radians(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.9, 32)]))
-AZIMUTH_STEP = math.radians(0.08)
+# Measured with ``tadp scan-stats`` against the real frames: 0.08 degrees (the sensor's finest setting) gave 34k
+# FOV points per frame against the real 19k and 1.5-2.4x the real points per car at every range; 0.14 gives 19k.
+AZIMUTH_STEP = math.radians(0.14)
 AZIMUTHS = np.arange(-math.pi / 2, math.pi / 2, AZIMUTH_STEP)
 
 
@@ -273,7 +277,7 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     with np.errstate(divide="ignore"):
         depth = np.where(denominator < 0, -SENSOR_HEIGHT / denominator, np.inf)
     reflect = np.full(shape, 0.0)
-    reflect[:] = rng.uniform(0.18, 0.32)
+    reflect[:] = rng.uniform(0.15, 0.45)  # asphalt: real frames put 0.38 of their points in 0.3-0.5
     glass = np.zeros(shape)
     owner = np.full(shape, -1)
     would_hit = np.zeros(len(objects))

@@ -19,9 +19,14 @@ from ..heads import HeadMaps
 from .dataset import KittiDataset, Sample, augment
 from .giou import giou_loss
 from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
+from .sensor_augment import ObjectDatabase, SensorNoise, sensor_noise
+from .synth import ELEVATIONS
 from .targets import assign_targets, direction_targets
 
-__all__ = ["TrainConfig", "compute_losses", "train", "save_checkpoint", "load_training_state"]
+__all__ = ["TrainConfig", "PRECISIONS", "compute_losses", "train", "save_checkpoint", "load_training_state",
+           "training_step"]
+
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass
@@ -36,11 +41,22 @@ class TrainConfig:
     grad_clip: float = 10.0
     seed: int = 0
     threads: int = 1
-    max_minutes: float | None = None  # stop (and save) when the wall-clock budget is spent
+    max_minutes: float | None = None  # stop (and save) when this run's wall-clock budget is spent
+    max_steps: int | None = None  # stop (and save) once the run, resumed parts included, has taken this many
     val_frames: int = 0  # frames held out from the end of the data for the per-epoch validation AP
     weights: LossWeights = field(default_factory=LossWeights)
     # Eq. 4's GIoU loss on the decoded boxes of positive anchors (the paper's best row, TADH with GIoU).
     giou: bool = True
+    # bf16: the forward under bfloat16 autocast (AMX), the dense 2-D part channels-last; master weights, the
+    # head's final maps, the losses and the optimizer stay float32.
+    precision: str = "bf16"
+    # Ground-truth sampling: paste objects from other training frames until a frame holds this many (0: off).
+    gt_sampling_target: int = 15
+    noise: SensorNoise = field(default_factory=SensorNoise)
+
+    def __post_init__(self):
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
@@ -146,68 +162,114 @@ def load_training_state(path: Path, model: SingleStageDetector, optimizer: torch
 
 
 def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, resume: bool = False,
-          progress: bool = True, log=print) -> Path:
-    """Train ``preset`` on the KITTI-format folder ``data``; checkpoints under ``out``. Returns the last one."""
+          progress: bool = True, log=print, val_data: str | Path | None = None) -> Path:
+    """Train ``preset`` on the KITTI-format folder ``data``; checkpoints under ``out``. Returns the last one.
+
+    Validation AP is computed after every epoch on ``val_data`` (a separate folder, its first
+    ``config.val_frames`` frames, or all when 0) or, without it, on the last ``config.val_frames`` frames of
+    ``data`` held out from training. Each epoch's order and augmentation are seeded by (seed, epoch), so a
+    resumed run draws what an uninterrupted one would have."""
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    rng = np.random.default_rng(config.seed)
     out = Path(out)
     dataset = KittiDataset(data)
-    if config.val_frames:
+    val = None
+    if val_data is not None:
+        val = KittiDataset(val_data)
+        if config.val_frames:
+            val = KittiDataset(val_data, val.frames[:config.val_frames])
+    elif config.val_frames:
         frames = dataset.frames
         dataset = KittiDataset(data, frames[:-config.val_frames])
         val = KittiDataset(data, frames[-config.val_frames:])
-    else:
-        val = None
     model = build_model(preset, seed=config.seed).train()
+    if config.precision == "bf16":
+        _channels_last(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    database = (ObjectDatabase.from_dataset(dataset, progress=progress) if config.gt_sampling_target else None)
+    if database is not None:
+        log(f"object database: {len(database)} objects from {len(dataset)} frames")
     state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
              "train_frames": len(dataset), "config": asdict(config), "history": []}
     last = out / "last.safetensors"
     if resume and last.exists():
         state = load_training_state(last, model, optimizer)
+        state.setdefault("configs", []).append({"from_step": state["step"], **asdict(config)})
         model.train()
         log(f"resumed from {last} at epoch {state['epoch']}, step {state['step']}")
-    started = time.time() - state["seconds"]
+    run_started = time.time()
+    seconds_before = state["seconds"]
     iterator_factory = _progress if progress else (lambda it, **_: it)
-    stop = False
+    stop = config.max_steps is not None and state["step"] >= config.max_steps
     while state["epoch"] < config.epochs and not stop:
         epoch = state["epoch"]
         lr = config.lr * config.lr_decay ** (epoch // config.lr_decay_every)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        order = rng.permutation(len(dataset))
+        order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
         batches = [order[i:i + config.batch_size] for i in range(0, len(order), config.batch_size)]
-        bar = iterator_factory(batches, desc=f"epoch {epoch + 1}/{config.epochs}")
-        for batch in bar:
-            samples = [augment(dataset[int(i)], rng) for i in batch]
-            maps = model([torch.from_numpy(s.points) for s in samples])
-            losses = compute_losses(model, maps, samples, config.weights, giou=config.giou)
-            optimizer.zero_grad()
-            losses["total"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
+        done = state.get("epoch_batches", 0)  # batches of this epoch done before a mid-epoch stop
+        bar = iterator_factory(list(enumerate(batches))[done:], desc=f"epoch {epoch + 1}/{config.epochs}")
+        for index, batch in bar:
+            rng = np.random.default_rng([config.seed, epoch, index])
+            samples = [_training_sample(dataset[int(i)], database, config, rng) for i in batch]
+            losses = training_step(model, optimizer, samples, config)
             state["step"] += 1
+            state["epoch_batches"] = index + 1
             if hasattr(bar, "set_postfix"):
                 bar.set_postfix({k: f"{float(v.detach()):.3f}" for k, v in losses.items() if k != "positives"},
                                 refresh=False)
             if state["step"] % 25 == 0:
                 state["history"].append({"step": state["step"], "epoch": epoch, "lr": lr,
+                                         "seconds": round(seconds_before + time.time() - run_started, 1),
                                          **{k: float(v.detach()) if torch.is_tensor(v) else float(v)
                                             for k, v in losses.items()}})
-            if config.max_minutes is not None and time.time() - started > config.max_minutes * 60:
+            out_of_time = config.max_minutes is not None and time.time() - run_started > config.max_minutes * 60
+            if out_of_time or (config.max_steps is not None and state["step"] >= config.max_steps):
                 stop = True
                 break
         if not stop:
             state["epoch"] += 1
-        state["seconds"] = time.time() - started
-        if val is not None:
-            state.setdefault("validation", []).append({"epoch": state["epoch"], **validate(model, val)})
+            state["epoch_batches"] = 0
+        state["seconds"] = seconds_before + time.time() - run_started
+        if val is not None and not stop:
+            state.setdefault("validation", []).append({"epoch": state["epoch"], "step": state["step"],
+                                                       **validate(model, val)})
             log(f"epoch {state['epoch']}: validation {state['validation'][-1]}")
             model.train()
         save_checkpoint(last, model, optimizer, state)
     log(f"finished at epoch {state['epoch']}, step {state['step']}, {state['seconds'] / 60:.1f} min -> {last}")
     return last
+
+
+def _training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
+                     rng: np.random.Generator) -> Sample:
+    """Ground-truth sampling, sensor noise (beam dropout against the generator's HDL-64E elevations), then the
+    global flip / rotation / scaling."""
+    if database is not None:
+        sample = database.paste(sample, rng, config.gt_sampling_target)
+    return augment(sensor_noise(sample, rng, config.noise, ELEVATIONS), rng)
+
+
+def training_step(model: SingleStageDetector, optimizer: torch.optim.Optimizer, samples: list[Sample],
+                  config: TrainConfig) -> dict:
+    """One optimizer step on ``samples``; returns the loss terms (float32 tensors)."""
+    bf16 = config.precision == "bf16"
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        maps = model([torch.from_numpy(s.points) for s in samples],
+                     memory_format=torch.channels_last if bf16 else torch.contiguous_format)
+    losses = compute_losses(model, maps, samples, config.weights, giou=config.giou)
+    optimizer.zero_grad()
+    losses["total"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+    optimizer.step()
+    return losses
+
+
+def _channels_last(model: SingleStageDetector) -> None:
+    """The dense 2-D part's 4-D weights channels-last (the sparse backbone's 5-D weights are left alone)."""
+    model.backbone_2d.to(memory_format=torch.channels_last)
+    model.dense_head.to(memory_format=torch.channels_last)
 
 
 def _progress(iterable, desc: str):

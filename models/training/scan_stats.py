@@ -1,0 +1,142 @@
+"""How a folder of scans looks to a detector: the statistics on which synthetic and real LiDAR frames are compared.
+
+``tadp scan-stats DIR [DIR ...]`` prints them side by side. Each is computed the same way on every folder (the
+camera field of view only, as KITTI labels it), so a gap between two columns is a gap between the scans, not between
+two definitions:
+
+* points per car against range (median count inside the labelled box, per 10 m band),
+* the reflectance histogram (share of points per tenth of [0, 1]),
+* the share of ground points (within 0.2 m of the lowest point of their 2 m x 2 m cell, that cell at most 1 m
+  above the lowest ground expected under a 1.73 m sensor),
+* car bottoms above the local ground (box bottom minus the lowest non-car point within 4 m of its centre),
+* occlusion levels and truncation of the labelled cars, cars and points per frame.
+
+The real frames are measured, never trained on: this is how the generator is checked against them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tadp.core.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_labels, read_points
+
+__all__ = ["ScanStats", "scan_stats", "format_comparison", "RANGE_BANDS"]
+
+RANGE_BANDS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 70.0)
+GROUND_CELL = 2.0
+GROUND_BAND = 0.2
+
+
+@dataclass
+class ScanStats:
+    """Statistics of one folder (see the module docstring for each definition)."""
+
+    root: str
+    frames: int = 0
+    points_per_frame: list[int] = field(default_factory=list)
+    cars_per_frame: list[int] = field(default_factory=list)
+    car_points: dict[str, list[int]] = field(default_factory=dict)  # range band -> point counts
+    reflectance_hist: np.ndarray = field(default_factory=lambda: np.zeros(10))
+    ground_share: list[float] = field(default_factory=list)
+    car_bottom_above_ground: list[float] = field(default_factory=list)
+    occlusion: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    truncated_share: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, str]:
+        """Row name -> formatted value, in a fixed order."""
+        rows = {"frames": str(self.frames),
+                "FOV points per frame (median)": _median(self.points_per_frame, "{:.0f}"),
+                "cars per frame (mean)": _mean(self.cars_per_frame, "{:.1f}")}
+        for band, counts in self.car_points.items():
+            rows[f"points per car, {band} m (median, n)"] = (_median(counts, "{:.0f}") + f" ({len(counts)})")
+        hist = self.reflectance_hist / max(self.reflectance_hist.sum(), 1)
+        rows["reflectance mean"] = f"{float((hist * (np.arange(10) + 0.5) / 10).sum()):.3f}"
+        rows["reflectance share 0-0.1 / 0.1-0.3 / 0.3-0.5 / >0.5"] = " / ".join(
+            f"{v:.2f}" for v in (hist[0], hist[1:3].sum(), hist[3:5].sum(), hist[5:].sum()))
+        rows["ground share (mean)"] = _mean(self.ground_share, "{:.2f}")
+        rows["car bottom above ground, m (median)"] = _median(self.car_bottom_above_ground, "{:+.2f}")
+        occ = self.occlusion / max(self.occlusion.sum(), 1)
+        rows["car occlusion 0/1/2/3"] = " / ".join(f"{v:.2f}" for v in occ)
+        rows["cars truncated > 0.1 (share)"] = _mean(self.truncated_share, "{:.2f}")
+        return rows
+
+
+def _median(values, fmt: str) -> str:
+    return fmt.format(float(np.median(values))) if len(values) else "-"
+
+
+def _mean(values, fmt: str) -> str:
+    return fmt.format(float(np.mean(values))) if len(values) else "-"
+
+
+def _in_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Mask of ``points [N, >=3]`` inside ``box [7]`` (x, y, z, l, w, h, yaw)."""
+    d = points[:, :3].astype(np.float64) - box[:3]
+    c, s = math.cos(-box[6]), math.sin(-box[6])
+    u, v = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    return (np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
+
+
+def _ground_mask(points: np.ndarray) -> np.ndarray:
+    cells = np.floor(points[:, :2] / GROUND_CELL).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    lowest = np.full(inverse.max() + 1 if len(inverse) else 0, np.inf)
+    np.minimum.at(lowest, inverse, points[:, 2])
+    cell_low = lowest[inverse]
+    return (points[:, 2] - cell_low < GROUND_BAND) & (cell_low < -1.73 + 1.0)
+
+
+def scan_stats(root: str | Path, frames: list[str] | None = None, classes=("Car",)) -> ScanStats:
+    """Statistics of the KITTI-format folder ``root`` (``velodyne/``, ``label_2/``, ``calib/``)."""
+    root = Path(root)
+    names = frames if frames is not None else sorted(p.stem for p in (root / "velodyne").glob("*.bin"))
+    if not names:
+        raise FileNotFoundError(f"no velodyne/*.bin under {root}")
+    bands = [f"{int(lo)}-{int(hi)}" for lo, hi in zip(RANGE_BANDS[:-1], RANGE_BANDS[1:])]
+    stats = ScanStats(str(root), car_points={band: [] for band in bands})
+    for name in names:
+        calib = Calibration.from_file(root / "calib" / f"{name}.txt")
+        points = read_points(root / "velodyne" / f"{name}.bin")
+        points = points[fov_mask(points, calib)]
+        labels = [o for o in read_labels(root / "label_2" / f"{name}.txt") if o.type in classes]
+        stats.frames += 1
+        stats.points_per_frame.append(len(points))
+        stats.cars_per_frame.append(len(labels))
+        stats.reflectance_hist += np.histogram(np.clip(points[:, 3], 0, 0.999), bins=10, range=(0, 1))[0]
+        ground = _ground_mask(points)
+        stats.ground_share.append(float(ground.mean()) if len(points) else 0.0)
+        if not labels:
+            continue
+        boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in labels]), calib)
+        on_car = np.zeros(len(points), bool)
+        inside = [_in_box(points, box) for box in boxes]
+        for mask in inside:
+            on_car |= mask
+        for obj, box, mask in zip(labels, boxes, inside):
+            distance = float(np.hypot(box[0], box[1]))
+            band = np.searchsorted(RANGE_BANDS, distance, side="right") - 1
+            if 0 <= band < len(bands):
+                stats.car_points[bands[band]].append(int(mask.sum()))
+            near = (~on_car) & (np.hypot(points[:, 0] - box[0], points[:, 1] - box[1]) < 4.0)
+            if near.any():
+                stats.car_bottom_above_ground.append(float(box[2] - box[5] / 2 - points[near, 2].min()))
+            if 0 <= obj.occluded <= 3:
+                stats.occlusion[obj.occluded] += 1
+            stats.truncated_share.append(float(obj.truncated > 0.1))
+    return stats
+
+
+def format_comparison(columns: list[ScanStats]) -> str:
+    """A Markdown table, one column per folder."""
+    summaries = [c.summary() for c in columns]
+    rows = list(summaries[0])
+    header = "| statistic | " + " | ".join(Path(c.root).as_posix() for c in columns) + " |"
+    lines = [header, "|---|" + "---|" * len(columns)]
+    for row in rows:
+        lines.append(f"| {row} | " + " | ".join(s.get(row, "-") for s in summaries) + " |")
+    return "\n".join(lines)
