@@ -362,7 +362,8 @@ def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, classes=("Car",),
 
 def evaluate_frames(root: str | Path, predictions: dict, frames: list[str], class_names) -> dict:
     """Evaluate LiDAR-frame predictions ``{frame: (boxes [M, 7], scores [M], labels [M])}`` against a
-    KITTI-format folder's labels; returns Car (first class) BEV and 3-D AP40 at the strict overlap, Moderate."""
+    KITTI-format folder's labels; returns Car (first class) BEV and 3-D AP40 at the strict overlap, Moderate, and
+    the plain count of :func:`recall_summary` (``recall``: found, total, false positives)."""
     from .labels import lidar_predictions_to_objects
     from .kitti import Calibration
 
@@ -376,8 +377,10 @@ def evaluate_frames(root: str | Path, predictions: dict, frames: list[str], clas
                                                                               calib)))
     cls = class_names[0]
     result = evaluate(gts, dts, (cls,))[cls]["strict"]
+    recall = recall_summary(gts, dts, cls)
     return {"bev_AP40_moderate": result["bev"]["AP40"][1], "3d_AP40_moderate": result["3d"]["AP40"][1],
-            "3d_AP40": result["3d"]["AP40"]}
+            "3d_AP40": result["3d"]["AP40"],
+            "recall": {k: recall[k] for k in ("found", "total", "false_positives", "min_iou")}}
 
 
 def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls: str = "Car",

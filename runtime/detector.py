@@ -18,7 +18,8 @@ from .contract import check_contract
 from .metadata import ModelMetadata
 from .session import create_session
 
-__all__ = ["Box", "DetectionResult", "Detector", "OnnxBackend", "InputError"]
+__all__ = ["Box", "DetectionResult", "Detector", "OnnxBackend", "InputError", "RUNTIMES", "PRECISIONS",
+           "create_backend"]
 
 
 class OnnxBackend:
@@ -49,19 +50,48 @@ class OnnxBackend:
         return boxes, scores, labels
 
 
+RUNTIMES = ("onnxruntime", "openvino")
+PRECISIONS = ("f32", "bf16")
+
+
+def create_backend(path: str | Path, runtime: str = "onnxruntime", precision: str = "f32",
+                   threads: int | None = None, memory_arena: bool = True):
+    """The backend that runs ``path``: onnxruntime (``f32`` only: its CPU provider has no bf16 kernels for this
+    graph) or OpenVINO (``f32`` or ``bf16``). An int8 file runs its quantized operators in int8 on either."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if runtime == "onnxruntime":
+        if precision != "f32":
+            raise ValueError(f"onnxruntime runs this graph in f32 only; for {precision} use runtime='openvino'")
+        return OnnxBackend(path, threads, memory_arena)
+    from .openvino_backend import OpenVinoBackend
+
+    return OpenVinoBackend(path, threads, precision)
+
+
 class Detector(Pipeline):
-    """Runs a ``tadp export`` file with onnxruntime on the CPU and post-processes its boxes.
+    """Runs a ``tadp export`` file on the CPU and post-processes its boxes.
 
     Points outside the model's range are ignored by the graph; points with a NaN or infinite value are dropped
     and counted (:mod:`tadp.core.points`), so any cloud is accepted.
 
     Args:
-        path: the ONNX file. threads: onnxruntime intra-op threads (None: onnxruntime's default).
+        path: the ONNX file (float32, or int8 from ``tadp export --precision int8``).
+        threads: inference threads (None: the runtime's default).
         memory_arena: onnxruntime's CPU memory arena (see :func:`tadp.runtime.session.create_session`).
+        runtime: ``onnxruntime`` or ``openvino`` (an optional extra).
+        precision: the floating-point arithmetic, ``f32`` or ``bf16`` (OpenVINO only).
     """
 
-    def __init__(self, path: str | Path, threads: int | None = None, memory_arena: bool = True):
-        super().__init__(OnnxBackend(path, threads, memory_arena))
+    def __init__(self, path: str | Path, threads: int | None = None, memory_arena: bool = True,
+                 runtime: str = "onnxruntime", precision: str = "f32"):
+        super().__init__(create_backend(path, runtime, precision, threads, memory_arena))
+
+    @property
+    def runtime(self) -> str:
+        return self.backend.name
 
     @property
     def path(self) -> Path:
@@ -73,6 +103,7 @@ class Detector(Pipeline):
 
     @property
     def session(self):
+        """The onnxruntime session (onnxruntime backend only)."""
         return self.backend.session
 
     @property

@@ -25,6 +25,8 @@ class ModelMetadata:
     versions: dict
     config: dict
     raw: dict
+    precision: str = "fp32"  # of the file's arithmetic: fp32, or int8 (QDQ) from tadp export --precision int8
+    calibration: dict | None = None  # int8 only: the calibration set and method
 
     @property
     def post(self) -> PostProcessing:
@@ -50,4 +52,6 @@ class ModelMetadata:
             versions=json.loads(props.get("tadp.versions", "{}")),
             config=json.loads(props["tadp.config"]),
             raw=dict(props),
+            precision=props.get("tadp.precision", "fp32"),
+            calibration=json.loads(props["tadp.calibration"]) if "tadp.calibration" in props else None,
         )

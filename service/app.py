@@ -35,7 +35,8 @@ def create_app(settings: Settings | None = None, detector: Detector | None = Non
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         state.detector = detector or Detector(settings.model_path, threads=settings.threads,
-                                              memory_arena=settings.memory_arena)
+                                              memory_arena=settings.memory_arena, runtime=settings.runtime,
+                                              precision=settings.precision)
         await run_in_threadpool(state.detector.detect, np.zeros((100, 4), np.float32))  # warm-up
         state.ready = True
         yield

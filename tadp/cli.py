@@ -33,6 +33,13 @@ def _bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scan_stats(args: argparse.Namespace) -> int:
+    from tadp.models.training.scan_stats import format_comparison, scan_stats
+
+    print(format_comparison([scan_stats(folder) for folder in args.folders]))
+    return 0
+
+
 def _default_frame() -> str | None:
     import os
     from pathlib import Path
@@ -126,10 +133,25 @@ def _export(args: argparse.Namespace) -> int:
     # `make export` independent of the KITTI data.
     points, _ = generate_frame(0)
     points = points[fov_mask(points, KITTI_CALIBRATION)]
-    out = args.out or f"artifacts/{args.preset}.onnx"
-    report = export_onnx(model, out, points, checkpoint=checkpoint)
+    if args.precision == "fp32":
+        out = args.out or f"artifacts/{args.preset}.onnx"
+        report = export_onnx(model, out, points, checkpoint=checkpoint)
+        print(report.summary())
+        print(f"weights: {report.metadata['tadp.weights']}")
+        return 0
+    import tempfile
+    from pathlib import Path
+
+    from tadp.export.quantize import calibration_clouds, calibration_record, quantize_int8
+
+    out = args.out or f"artifacts/{args.preset}.int8.onnx"
+    with tempfile.TemporaryDirectory() as scratch:
+        fp32 = Path(scratch) / "fp32.onnx"
+        print(export_onnx(model, fp32, points, checkpoint=checkpoint).summary())
+        clouds = calibration_clouds(args.calibration_frames)
+        report = quantize_int8(fp32, out, clouds, method=args.calibration_method,
+                               calibration=calibration_record(len(clouds)))
     print(report.summary())
-    print(f"weights: {report.metadata['tadp.weights']}")
     return 0
 
 
@@ -209,13 +231,16 @@ def _load_for_serving(settings, explicit_path: bool):
             raise _Refusal(f"no such file: {path}; make one with `make export` or `tadp export --preset NAME "
                            f"--out {path}`")
         print(f"{path} is missing: exporting {DEFAULT_PRESET} first (make export)", file=sys.stderr)
-        _export(argparse.Namespace(preset=DEFAULT_PRESET, checkpoint=None, out=str(path)))
+        _export(argparse.Namespace(preset=DEFAULT_PRESET, checkpoint=None, out=str(path), precision="fp32"))
     if path.is_dir():
         raise _Refusal(f"{path} is a folder, not an ONNX file")
     try:
-        return Detector(path, threads=settings.threads, memory_arena=settings.memory_arena)
+        return Detector(path, threads=settings.threads, memory_arena=settings.memory_arena,
+                        runtime=settings.runtime, precision=settings.precision)
     except ContractError as error:
         raise _Refusal(f"{path} is not a tadp detector: its interface breaks the contract ({error})") from error
+    except ImportError as error:  # runtime openvino without the extra installed
+        raise _Refusal(str(error)) from error
     except OSError as error:
         raise _Refusal(f"cannot read {path}: {error.strerror or error}") from error
     except Exception as error:  # onnxruntime's own errors (InvalidProtobuf, Fail, ...) and metadata errors
@@ -230,7 +255,8 @@ def _serve(args: argparse.Namespace) -> int:
     from tadp.service.settings import Settings
 
     overrides = {k: v for k, v in (("model_path", args.onnx), ("host", args.host), ("port", args.port),
-                                   ("threads", args.threads)) if v is not None}
+                                   ("threads", args.threads), ("runtime", args.runtime),
+                                   ("precision", args.precision)) if v is not None}
     try:
         settings = Settings(**overrides)
         if not settings.memory_arena:
@@ -315,6 +341,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench_train.add_argument("--markdown", default=None)
     bench_train.set_defaults(run=_bench_train)
 
+    stats = commands.add_parser(
+        "scan-stats", help="compare KITTI-format folders (e.g. synthetic and real): points per car by range, "
+                           "reflectance, ground share, occlusion")
+    stats.add_argument("folders", nargs="+", help="folders with velodyne/ label_2/ calib/")
+    stats.set_defaults(run=_scan_stats)
+
     info = commands.add_parser("info", help="parameters and FLOPs per stage of a preset, on a real frame")
     info.add_argument("--preset", default="tadp_kitti_car")
     info.add_argument("--checkpoint", default=None, help=".safetensors or OpenPCDet .pth (weights only)")
@@ -327,7 +359,13 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--checkpoint", default=None,
                         help="weights (default: checkpoints/<preset>.safetensors if present; 'none' for the "
                              "fixed-seed initialisation)")
-    export.add_argument("--out", default=None, help="default: artifacts/<preset>.onnx")
+    export.add_argument("--out", default=None, help="default: artifacts/<preset>.onnx (.int8.onnx for int8)")
+    export.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+                        help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
+                             "generated scans; the integer plumbing stays exact")
+    export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
+    export.add_argument("--calibration-method", choices=("moving-average", "minmax"), default="moving-average",
+                        help="int8: activation ranges by moving-average or plain min / max over the frames")
     export.set_defaults(run=_export)
 
     parity = commands.add_parser("parity", help="prove the ONNX file computes what the PyTorch model computes")
@@ -344,6 +382,10 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("files", nargs="+", help="; ".join(f"{', '.join(f.suffixes)}: {f.doc}" for f in FORMATS))
     detect.add_argument("--onnx", default=DEFAULT_ONNX)
     detect.add_argument("--backend", choices=["onnx", "torch"], default="onnx")
+    detect.add_argument("--runtime", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                        help="onnx backend: the runtime (openvino needs the extra: pip install 'tadp[openvino]')")
+    detect.add_argument("--precision", choices=("f32", "bf16"), default="f32",
+                        help="onnx backend: floating-point arithmetic; bf16 (AMX) with --runtime openvino")
     detect.add_argument("--preset", default=DEFAULT_PRESET, help="torch backend: the preset")
     detect.add_argument("--checkpoint", default=None,
                         help="torch backend: weights (default: checkpoints/<preset>.safetensors, as tadp export)")
@@ -369,7 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--onnx", default=None, help=f"default: {DEFAULT_ONNX} (exported first if missing)")
     serve.add_argument("--host", default=None, help="default 127.0.0.1")
     serve.add_argument("--port", type=int, default=None, help="default 8000")
-    serve.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default 2)")
+    serve.add_argument("--threads", type=int, default=None, help="inference threads (default 2)")
+    serve.add_argument("--runtime", choices=("onnxruntime", "openvino"), default=None,
+                       help="default onnxruntime; openvino needs the extra (pip install 'tadp[openvino]')")
+    serve.add_argument("--precision", choices=("f32", "bf16"), default=None,
+                       help="default f32; bf16 (AMX) with --runtime openvino")
     serve.add_argument("--debug", action="store_true", help="debug logging, and a traceback for start-up faults")
     serve.set_defaults(run=_serve)
 

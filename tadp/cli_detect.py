@@ -27,7 +27,11 @@ def _pipeline(args):
 
     if not Path(args.onnx).exists():
         raise SystemExit(f"tadp detect: {args.onnx} does not exist; run `make export` or pass --onnx")
-    return Detector(args.onnx, threads=args.threads), str(args.onnx)
+    try:
+        detector = Detector(args.onnx, threads=args.threads, runtime=args.runtime, precision=args.precision)
+    except (ImportError, ValueError) as error:  # openvino not installed; a precision the runtime lacks
+        raise SystemExit(f"tadp detect: {error}") from error
+    return detector, str(args.onnx)
 
 
 def _calibration(calib_path: str | None, cloud: str):
@@ -65,6 +69,7 @@ def main(args) -> int:
             out.mkdir(parents=True, exist_ok=True)
             draw_bev(points, result.boxes, out / f"{Path(path).stem}.png")
     text = json.dumps({"model": model_name, "backend": pipeline.backend.name, "weights": pipeline.backend.weights,
+                       "precision": getattr(pipeline.backend, "precision", "f32"),
                        "results": results}, indent=2)
     if args.json:
         Path(args.json).write_text(text)

@@ -1,0 +1,112 @@
+"""The same ``tadp export`` file on OpenVINO, the second CPU runtime (optional extra: ``pip install tadp[openvino]``).
+
+OpenVINO reads the standard-operator file unchanged (NonZero, ScatterND, GridSample, TopK and, for an int8 file,
+QuantizeLinear / DequantizeLinear). ``precision`` is its inference precision for the floating-point arithmetic:
+``f32``, or ``bf16`` on the CPU's AMX / AVX-512 bf16 units. On those CPUs OpenVINO's default is bf16, so f32 is
+always asked for explicitly. An int8 file's quantized operators run in int8 under either.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tadp.core.points import as_points
+
+from .contract import check_contract
+from .metadata import ModelMetadata
+
+__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available"]
+
+OPENVINO_PRECISIONS = ("f32", "bf16")
+_ELEMENT_TYPES = {"f32": "tensor(float)", "i64": "tensor(int64)", "i32": "tensor(int32)", "f16": "tensor(float16)",
+                  "bf16": "tensor(bfloat16)", "u8": "tensor(uint8)", "i8": "tensor(int8)"}
+
+
+def openvino_available() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class _Port:
+    """An OpenVINO port seen as the contract sees an onnxruntime NodeArg (name, type string, shape)."""
+
+    name: str
+    type: str
+    shape: list
+
+
+def _port(port) -> _Port:
+    shape = [d.get_length() if d.is_static else "dynamic" for d in port.get_partial_shape()]
+    element = port.get_element_type().get_type_name()
+    return _Port(port.get_any_name(), _ELEMENT_TYPES.get(element, element), shape)
+
+
+class _Interface:
+    def __init__(self, model):
+        self._inputs = [_port(p) for p in model.inputs]
+        self._outputs = [_port(p) for p in model.outputs]
+
+    def get_inputs(self):
+        return self._inputs
+
+    def get_outputs(self):
+        return self._outputs
+
+
+def read_metadata_props(path: Path) -> dict[str, str]:
+    """The file's ``metadata_props`` (OpenVINO does not expose them), read without the weights' payload."""
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    return {p.key: p.value for p in model.metadata_props}
+
+
+class OpenVinoBackend:
+    """A ``tadp export`` file compiled by OpenVINO for the CPU, its contract checked and its metadata read.
+
+    Args:
+        path: the ONNX file. threads: inference threads (None: OpenVINO's default).
+        precision: ``f32`` or ``bf16`` (the floating-point arithmetic; see the module docstring).
+    Raises:
+        ImportError: OpenVINO is not installed (``pip install 'tadp[openvino]'``).
+        ContractError, ValueError: as :class:`~tadp.runtime.detector.OnnxBackend`.
+    """
+
+    name = "openvino"
+
+    def __init__(self, path: str | Path, threads: int | None = None, precision: str = "f32"):
+        if precision not in OPENVINO_PRECISIONS:
+            raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
+        try:
+            import openvino as ov
+        except ImportError as error:
+            raise ImportError("runtime 'openvino' needs OpenVINO: pip install 'tadp[openvino]'") from error
+        self.path = Path(path)
+        self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        self.precision = precision
+        core = ov.Core()
+        model = core.read_model(str(self.path))
+        check_contract(_Interface(model))
+        config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        self.compiled = core.compile_model(model, "CPU", config)
+        self._outputs = [self.compiled.output(name) for name in ("boxes", "scores", "labels")]
+        self.metadata = ModelMetadata.from_props(read_metadata_props(self.path))
+        self.post = self.metadata.post
+        self.weights = self.metadata.weights
+
+    def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The graph's outputs before NMS: boxes ``[M, 7]``, scores ``[M]``, labels ``[M]`` (int64)."""
+        request = self.compiled.create_infer_request()  # one per call: requests are not shared across threads
+        result = request.infer({"points": as_points(points)})
+        boxes, scores, labels = (np.asarray(result[port]) for port in self._outputs)
+        return boxes.astype(np.float32, copy=False), scores.astype(np.float32, copy=False), labels.astype(np.int64)

@@ -1,0 +1,142 @@
+"""The same file on a second runtime (OpenVINO, f32 and bf16) and the int8 file from ``tadp export --precision
+int8``: contract, metadata, exact integer plumbing, and detections measured against float32 onnxruntime."""
+
+from __future__ import annotations
+
+import collections
+import json
+
+import numpy as np
+import onnx
+import pytest
+
+from tadp.bench.accuracy import matched_share
+from tadp.runtime.detector import Detector
+from tadp.runtime.openvino_backend import openvino_available
+from support import FRAMES, load_frame
+
+needs_openvino = pytest.mark.skipif(not openvino_available(),
+                                    reason="OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
+
+
+@pytest.fixture(scope="session")
+def shipped_int8(shipped_onnx, tmp_path_factory):
+    from tadp.export.quantize import calibration_clouds, quantize_int8
+
+    path, _ = shipped_onnx
+    out = tmp_path_factory.mktemp("int8") / "tadp_lite_kitti_car.int8.onnx"
+    report = quantize_int8(path, out, calibration_clouds(6), calibration={"source": "test", "frames": 6})
+    assert report.float32_nodes  # the first sparse convolution and the head outputs stay float32
+    return out, report
+
+
+def _frames(kitti_dir):
+    return {f: load_frame(kitti_dir, f) for f in FRAMES}
+
+
+def _detections(detector, clouds):
+    results = [detector.detect(points) for points in clouds.values()]
+    return [(r.array, r.scores, r.labels) for r in results]
+
+
+def test_runtime_and_precision_are_checked(shipped_onnx):
+    path, _ = shipped_onnx
+    with pytest.raises(ValueError, match="use runtime='openvino'"):
+        Detector(path, runtime="onnxruntime", precision="bf16")
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        Detector(path, runtime="tensorrt")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        Detector(path, precision="fp16")
+
+
+@needs_openvino
+def test_openvino_f32_gives_the_onnxruntime_boxes(shipped_onnx, kitti_dir):
+    path, _ = shipped_onnx
+    clouds = _frames(kitti_dir)
+    reference = Detector(path, threads=2)
+    other = Detector(path, threads=2, runtime="openvino", precision="f32")
+    assert other.runtime == "openvino" and other.metadata.preset == reference.metadata.preset
+    for points in clouds.values():
+        a, b = reference.raw(points), other.raw(points)
+        assert b[2].dtype == np.int64 and b[0].shape[1:] == (7,)
+        # Before NMS: the same candidates (top-K after the threshold), scores within 5e-4.
+        assert len(a[0]) == len(b[0])
+        if len(a[0]):
+            matched, total = matched_share([a], [b], min_iou=0.99)
+            assert matched == total
+            np.testing.assert_allclose(np.sort(a[1]), np.sort(b[1]), atol=5e-4)
+
+
+@needs_openvino
+def test_openvino_bf16_finds_what_f32_finds(shipped_onnx, kitti_dir):
+    path, _ = shipped_onnx
+    clouds = _frames(kitti_dir)
+    reference = _detections(Detector(path, threads=2), clouds)
+    bf16 = _detections(Detector(path, threads=2, runtime="openvino", precision="bf16"), clouds)
+    matched, total = matched_share(reference, bf16)
+    # bf16 keeps ~3 significant digits: boxes near the score threshold may fall either side of it.
+    assert total == 0 or matched / total >= 0.7, (matched, total)
+
+
+def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, shipped_int8):
+    fp32_path, _ = shipped_onnx
+    path, report = shipped_int8
+    model, fp32 = onnx.load(str(path)), onnx.load(str(fp32_path))
+    assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
+    props = {p.key: p.value for p in model.metadata_props}
+    assert props["tadp.precision"] == "int8"
+    calibration = json.loads(props["tadp.calibration"])
+    assert calibration["frames"] == 6 and calibration["weights"] == "int8 per-channel symmetric"
+    # Every Conv and ConvTranspose and every MatMul with a weight initializer now reads dequantized inputs, but
+    # for those kept in float32: the first (raw point features in) and those no arithmetic follows (head outputs).
+    initializers = {i.name for i in fp32.graph.initializer}
+    weighted = [n for n in fp32.graph.node if n.op_type in ("Conv", "ConvTranspose")
+                or (n.op_type == "MatMul" and any(x in initializers for x in n.input))]
+    kept = set(report.float32_nodes)
+    assert weighted[0].name in kept and json.loads(props["tadp.calibration"])["float32_nodes"] == report.float32_nodes
+    head_outputs = {n.name for n in fp32.graph.node if n.name.startswith("node_conv2d")} & kept
+    assert len(head_outputs) >= 4  # classes, residuals, directions, IoU
+    assert report.quantized_nodes == dict(collections.Counter(n.op_type for n in weighted if n.name not in kept))
+    # Only Q/DQ pairs were added: every other operator (voxelizer, index maps, decoding) is as it was.
+    ops = collections.Counter(n.op_type for n in model.graph.node
+                              if n.op_type not in ("QuantizeLinear", "DequantizeLinear"))
+    assert ops == collections.Counter(n.op_type for n in fp32.graph.node)
+    # Its metadata otherwise is the float32 file's, and the runtime reads it.
+    detector = Detector(path, threads=2)
+    assert detector.metadata.precision == "int8" and detector.metadata.calibration["frames"] == 6
+    assert Detector(fp32_path).metadata.precision == "fp32"
+
+
+def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):
+    fp32_path, _ = shipped_onnx
+    path, _ = shipped_int8
+    clouds = _frames(kitti_dir)
+    reference = _detections(Detector(fp32_path, threads=2), clouds)
+    int8 = _detections(Detector(path, threads=2), clouds)
+    matched, total = matched_share(reference, int8)
+    assert total == 0 or matched / total >= 0.6, (matched, total)
+    # The voxelizer is outside the quantized arithmetic: an empty cloud stays empty.
+    assert len(Detector(path, threads=2).detect(np.zeros((0, 4), np.float32)).array) == 0
+
+
+@needs_openvino
+def test_int8_file_runs_on_openvino(shipped_int8, kitti_dir):
+    path, _ = shipped_int8
+    points = load_frame(kitti_dir, "000008")
+    reference = _detections(Detector(path, threads=2), {"f": points})
+    openvino = _detections(Detector(path, threads=2, runtime="openvino", precision="f32"), {"f": points})
+    matched, total = matched_share(reference, openvino)
+    assert total == 0 or matched / total >= 0.6, (matched, total)
+
+
+def test_matched_share_by_hand():
+    box = np.array([[10.0, 0, -1, 4, 2, 1.5, 0]])
+    shifted = box + np.array([[0.2, 0, 0, 0, 0, 0, 0]])  # BEV IoU 3.8 * 2 / (4.2 * 2) = 0.905
+    far = box + np.array([[3.0, 0, 0, 0, 0, 0, 0]])  # IoU 1 / 7
+    one = (box, np.array([0.9]), np.array([0]))
+    assert matched_share([one], [(shifted, np.array([0.5]), np.array([0]))]) == (1, 1)
+    assert matched_share([one], [(shifted, np.array([0.5]), np.array([1]))]) == (0, 1)  # another label
+    assert matched_share([one], [(far, np.array([0.5]), np.array([0]))]) == (0, 1)
+    two = (np.concatenate([box, box]), np.array([0.9, 0.8]), np.array([0, 0]))
+    assert matched_share([two], [(shifted, np.array([0.5]), np.array([0]))]) == (1, 2)  # matched once only
+    assert matched_share([one], [(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64))]) == (0, 1)
