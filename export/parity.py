@@ -8,6 +8,13 @@
 3. The production file's own outputs against ``SingleStageDetector.predict``, before and after NMS, matched one to one:
    BEV IoU >= 0.999, |score difference| <= 1e-4, same label.
 
+The same file runs on either runtime (``runtime="onnxruntime" | "openvino"``). The gate depends on the arithmetic
+(:data:`TOLERANCES`): f32 on either runtime is held to the numbers above. bf16 (OpenVINO on AMX) and an int8 file
+carry about 3 and 2 significant digits: their stages are held to 25 % of each tensor's peak (bf16 measured up to 17 %
+in the direction logits, where the deformable sampling moves with its offsets; int8: not compared, the
+file has no stage outputs), and their detections must find at least 90 % of the reference's boxes (same label,
+BEV IoU >= 0.5) with the matched scores within 0.05. The integer stages stay identical in every mode.
+
 Clouds: the real KITTI frames (export with one, validate on all) and clouds of other sizes and shapes: empty,
 one point, all out of range, duplicated points, NaN and Inf values, more non-empty voxels than the cap.
 """
@@ -35,9 +42,38 @@ from tadp.runtime.session import create_session
 from .adapters import StagesAdapter
 from .onnx_export import export_onnx, file_sha256
 
-__all__ = ["StageResult", "CloudResult", "ParityReport", "robustness_clouds", "run_parity", "model_for_onnx"]
+__all__ = ["StageResult", "CloudResult", "ParityReport", "robustness_clouds", "run_parity", "model_for_onnx",
+           "Tolerance", "TOLERANCES", "tolerance_for"]
 
 INTEGER_STAGES = {"voxel_coords", "anchor_labels"}
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """The parity gate of one kind of arithmetic.
+
+    ``stage``: max abs (or peak-relative) error of each float stage, None where stages are not compared;
+    ``box_iou`` / ``score``: what a matched box must meet; ``exact_boxes``: the box lists must match one to one
+    (f32), else at least ``min_matched`` of the reference's boxes must be found."""
+
+    stage: float | None
+    box_iou: float
+    score: float
+    exact_boxes: bool
+    min_matched: float = 1.0
+
+
+TOLERANCES = {
+    "f32": Tolerance(stage=1e-4, box_iou=0.999, score=1e-4, exact_boxes=True),
+    "bf16": Tolerance(stage=0.25, box_iou=0.5, score=0.05, exact_boxes=False, min_matched=0.9),
+    "int8": Tolerance(stage=None, box_iou=0.5, score=0.05, exact_boxes=False, min_matched=0.9),
+}
+
+
+def tolerance_for(file_precision: str, precision: str) -> tuple[str, Tolerance]:
+    """The gate's name and :class:`Tolerance` for a file (fp32 / int8) run at ``precision`` (f32 / bf16)."""
+    name = "int8" if file_precision == "int8" else precision
+    return name, TOLERANCES[name]
 
 
 @dataclass
@@ -72,6 +108,9 @@ class ParityReport:
     preset: str
     tolerance: float
     clouds: list[CloudResult]
+    runtime: str = "onnxruntime"
+    precision: str = "f32"
+    gate: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -81,7 +120,13 @@ class ParityReport:
         return json.dumps(dataclasses.asdict(self) | {"ok": self.ok}, indent=2)
 
     def summary(self) -> str:
-        lines = [f"parity of {self.onnx} ({self.preset}) against PyTorch eager, tolerance {self.tolerance:g}:"]
+        g = self.gate or {"name": "f32", "exact_boxes": True, "box_iou": 0.999, "score": 1e-4}
+        boxes = (f"one to one at BEV IoU >= {g['box_iou']}, |score diff| <= {g['score']:g}" if g["exact_boxes"] else
+                 f">= {100 * g['min_matched']:.0f}% of the reference's found at BEV IoU >= {g['box_iou']}, "
+                 f"|score diff| <= {g['score']:g}")
+        stages = "not compared" if np.isnan(self.tolerance) else f"within {self.tolerance:g}"
+        lines = [f"parity of {self.onnx} ({self.preset}) on {self.runtime} {self.precision} against PyTorch eager; "
+                 f"gate {g['name']}: stages {stages}, boxes {boxes}:"]
         worst: dict[str, StageResult] = {}
         for cloud in self.clouds:
             for stage in cloud.stages:
@@ -155,61 +200,110 @@ def _compare(name: str, got: np.ndarray, expected: np.ndarray, tolerance: float)
                        "" if ok else f"max abs {diff:.3e}, max rel {rel:.3e} > {tolerance:g}")
 
 
-def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels) -> tuple[float, float, bool]:
-    if len(a_boxes) != len(b_boxes):
-        return 0.0, float("inf"), False
+def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels,
+                 gate: Tolerance = TOLERANCES["f32"]) -> tuple[float, float, bool, str]:
+    """Reference ``a`` against ``b``: (min IoU of the matches, max |score diff| of the matches, ok, note)."""
+    if gate.exact_boxes and len(a_boxes) != len(b_boxes):
+        return 0.0, float("inf"), False, f"{len(a_boxes)} vs {len(b_boxes)} boxes"
     if len(a_boxes) == 0:
-        return 1.0, 0.0, True
+        return 1.0, 0.0, True, ""
+    if len(b_boxes) == 0:
+        return 0.0, float("inf"), False, f"{len(a_boxes)} reference boxes, none found"
     iou = bev_iou(a_boxes, b_boxes)
     iou = np.where(a_labels[:, None] == b_labels[None, :], iou, 0.0)
-    best = iou.argmax(axis=1)
-    one_to_one = len(set(best.tolist())) == len(best)
-    min_iou = float(iou[np.arange(len(best)), best].min())
-    score_diff = float(np.abs(a_scores - b_scores[best]).max())
-    return min_iou, score_diff, one_to_one and min_iou >= 0.999 and score_diff <= 1e-4
+    if gate.exact_boxes:
+        best = iou.argmax(axis=1)
+        one_to_one = len(set(best.tolist())) == len(best)
+        min_iou = float(iou[np.arange(len(best)), best].min())
+        score_diff = float(np.abs(a_scores - b_scores[best]).max())
+        ok = one_to_one and min_iou >= gate.box_iou and score_diff <= gate.score
+        return min_iou, score_diff, ok, "" if ok else (f"min IoU {min_iou:.6f}, max score diff {score_diff:.2e}"
+                                                     + ("" if one_to_one else ", not one to one"))
+    # Loose gates: greedy one-to-one matching, the reference's best boxes first.
+    taken, ious, diffs = set(), [], []
+    for i in np.argsort(-a_scores):
+        candidates = [j for j in np.argsort(-iou[i]) if iou[i, j] >= gate.box_iou and j not in taken]
+        if candidates:
+            taken.add(int(candidates[0]))
+            ious.append(float(iou[i, candidates[0]]))
+            diffs.append(abs(float(a_scores[i]) - float(b_scores[candidates[0]])))
+    share = len(taken) / len(a_boxes)
+    min_iou = min(ious) if ious else 0.0
+    score_diff = max(diffs) if diffs else float("inf")
+    ok = share >= gate.min_matched and score_diff <= gate.score
+    return min_iou, score_diff, ok, (f"{len(taken)} of {len(a_boxes)} reference boxes found ({len(b_boxes)} "
+                                     f"boxes), min IoU {min_iou:.3f}, max score diff {score_diff:.3f}")
+
+
+class _Runner:
+    """One file on one runtime: ``run(points)`` -> every output, in the graph's order."""
+
+    def __init__(self, path: Path, runtime: str, precision: str, threads: int):
+        if runtime == "onnxruntime":
+            if precision != "f32":
+                raise ValueError(f"onnxruntime runs this graph in f32 only; for {precision} use runtime='openvino'")
+            session = create_session(path, threads)
+            check_contract(session)  # raises ContractError before any number is compared
+            self.run = lambda points: session.run(None, {"points": points})
+            self.props = session.get_modelmeta().custom_metadata_map
+        elif runtime == "openvino":
+            from tadp.runtime.openvino_backend import compile_for_cpu, read_metadata_props, run_all
+
+            compiled = compile_for_cpu(path, threads, precision)
+            self.run = lambda points: run_all(compiled, points)
+            self.props = read_metadata_props(path)
+        else:
+            raise ValueError(f"runtime must be onnxruntime or openvino, got {runtime!r}")
 
 
 def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint: str | Path | None = None,
-               tolerance: float = 1e-4, threads: int = 2, workdir: str | Path | None = None) -> ParityReport:
+               tolerance: float | None = None, threads: int = 2, workdir: str | Path | None = None,
+               runtime: str = "onnxruntime", precision: str = "f32") -> ParityReport:
+    """Parity of ``onnx_path`` on ``runtime`` at ``precision`` against the PyTorch model of its metadata.
+
+    ``tolerance`` overrides the stage bound of the gate (:data:`TOLERANCES`)."""
     onnx_path = Path(onnx_path)
-    session = create_session(onnx_path, threads)
-    check_contract(session)  # raises ContractError before any number is compared
-    meta = ModelMetadata.from_props(session.get_modelmeta().custom_metadata_map)
+    production = _Runner(onnx_path, runtime, precision, threads)
+    meta = ModelMetadata.from_props(production.props)
+    gate_name, gate = tolerance_for(meta.precision, precision)
+    stage_tolerance = tolerance if tolerance is not None else gate.stage
     model = model_for_onnx(meta, checkpoint)
     torch.set_num_threads(threads)
     names = list(STAGE_OUTPUTS)
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
-        stages_path = Path(tmp) / "stages.onnx"
-        export_onnx(model, stages_path, next(iter(clouds.values())), stages=True)
-        stages = create_session(stages_path, threads)
+        stages = None
+        if stage_tolerance is not None:
+            stages_path = Path(tmp) / "stages.onnx"
+            export_onnx(model, stages_path, next(iter(clouds.values())), stages=True)
+            stages = _Runner(stages_path, runtime, precision, threads)
         results = []
         for cloud_name, points in clouds.items():
             points = np.ascontiguousarray(points, dtype=np.float32)
             result = CloudResult(cloud_name, len(points))
-            got = stages.run(None, {"points": points})[len(OUTPUTS):]
-            with torch.no_grad():
-                expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
-            for name, g, e in zip(names, got, expected):
-                compared = _compare(name, g, e, tolerance)
-                compared.stage = stage_of_output(name)
-                result.stages.append(compared)
+            if stages is not None:
+                got = stages.run(points)[len(OUTPUTS):]
+                with torch.no_grad():
+                    expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
+                for name, g, e in zip(names, got, expected):
+                    compared = _compare(name, g, e, stage_tolerance)
+                    compared.stage = stage_of_output(name)
+                    result.stages.append(compared)
             # The production file against SingleStageDetector.predict: the same boxes, matched one to one (near-equal
             # scores may swap places), before NMS and after it.
-            prod = session.run(None, {"points": points})
+            prod = [np.asarray(x) for x in production.run(points)[:len(OUTPUTS)]]
             with torch.no_grad():
                 ref = [t.numpy() for t in model.predict(torch.from_numpy(points))]
-            min_iou, score_diff, matched = _match_boxes(*ref, *prod)
-            result.stages.append(StageResult("boxes before NMS", matched, (len(ref[0]),), note="" if matched else
-                                             f"{len(ref[0])} vs {len(prod[0])} boxes, min IoU {min_iou:.6f}, "
-                                             f"max score diff {score_diff:.2e}"))
+            *_, matched, note = _match_boxes(*ref, *prod, gate=gate)
+            result.stages.append(StageResult("boxes before NMS", matched, (len(ref[0]),), note=note))
             keep_t = rotated_nms(ref[0], ref[1], meta.nms_iou, meta.max_detections)
             keep_o = rotated_nms(prod[0], prod[1], meta.nms_iou, meta.max_detections)
-            min_iou, score_diff, matched = _match_boxes(*(r[keep_t] for r in ref), *(p[keep_o] for p in prod))
+            min_iou, score_diff, matched, note = _match_boxes(*(r[keep_t] for r in ref), *(p[keep_o] for p in prod),
+                                                              gate=gate)
             result.boxes_torch, result.boxes_onnx = len(keep_t), len(keep_o)
             result.min_box_iou, result.max_score_diff = min_iou, score_diff
-            result.stages.append(StageResult("boxes after NMS", matched, (len(keep_t),), note="" if matched else
-                                             f"{len(keep_t)} vs {len(keep_o)} boxes, min IoU {min_iou:.6f}, "
-                                             f"max score diff {score_diff:.2e}"))
+            result.stages.append(StageResult("boxes after NMS", matched, (len(keep_t),), note=note))
             result.ok = all(s.ok for s in result.stages)
             results.append(result)
-    return ParityReport(str(onnx_path), meta.preset, tolerance, results)
+    gate_record = {"name": gate_name, **dataclasses.asdict(gate)}
+    return ParityReport(str(onnx_path), meta.preset, stage_tolerance if stage_tolerance is not None else float("nan"),
+                        results, runtime, precision, gate_record)

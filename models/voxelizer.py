@@ -2,12 +2,51 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
 from .config import VoxelConfig
 
-__all__ = ["Voxelizer"]
+__all__ = ["Voxelizer", "cell_thresholds"]
+
+
+def _float32_order(values: np.ndarray) -> np.ndarray:
+    """float32 -> int64 with the same order (for bisection over representable values)."""
+    bits = values.astype(np.float32).view(np.int32).astype(np.int64)
+    return np.where(bits < 0, -(bits & 0x7FFFFFFF), bits)
+
+
+def _from_float32_order(keys: np.ndarray) -> np.ndarray:
+    bits = np.where(keys < 0, (-keys) | 0x80000000, keys).astype(np.int64)
+    return (bits & 0xFFFFFFFF).astype(np.uint32).view(np.float32)
+
+
+def cell_thresholds(low: float, size: float, cells: int) -> np.ndarray:
+    """``[cells + 1]`` float32: entry ``k`` is the smallest float32 ``p`` whose cell
+    ``floor(float32(float32(p - low) / size))`` is at least ``k`` (so a point's cell is the number of entries
+    ``<= p``, minus one).
+
+    With these a cell is decided by comparisons alone, exact in any runtime: a runtime that divides by
+    multiplying with the reciprocal (OpenVINO's CPU plugin does, constant divisor or not) puts some points a cell
+    off, 18 voxels of 18,451 on KITTI 000002; the comparisons put them back."""
+    low32, size32 = np.float32(low), np.float32(size)
+
+    def cell(p: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.floor((p.astype(np.float32) - low32) / size32)
+
+    k = np.arange(cells + 1, dtype=np.float64)
+    # Bracket: the answer lies within a few cells of low + k * size; widen generously, then bisect on the order.
+    lo = _float32_order(np.float32(low) + (k - 2) * np.float32(size))
+    hi = _float32_order(np.float32(low) + (k + 2) * np.float32(size))
+    assert np.all(cell(_from_float32_order(lo)) < k) and np.all(cell(_from_float32_order(hi)) >= k)
+    while np.any(hi - lo > 1):
+        mid = (lo + hi) // 2
+        above = cell(_from_float32_order(mid)) >= k
+        hi = np.where(above, mid, hi)
+        lo = np.where(above, lo, mid)
+    return _from_float32_order(hi)
 
 
 class Voxelizer(nn.Module):
@@ -35,10 +74,29 @@ class Voxelizer(nn.Module):
         self.register_buffer("high", torch.tensor(config.point_range[3:], dtype=torch.float32), persistent=False)
         self.register_buffer("size", torch.tensor(config.voxel_size, dtype=torch.float32), persistent=False)
         self.register_buffer("cells", torch.tensor(config.grid_size), persistent=False)
+        for axis, name in enumerate("xyz"):
+            table = cell_thresholds(config.point_range[axis], config.voxel_size[axis], config.grid_size[axis])
+            self.register_buffer(f"thresholds_{name}", torch.from_numpy(table), persistent=False)
 
     @property
     def max_voxels(self) -> int:
         return self.config.max_voxels_train if self.training else self.config.max_voxels_infer
+
+    def _cells(self, xyz: torch.Tensor) -> torch.Tensor:
+        """In-range points ``[N, 3]`` -> cells ``[N, 3]`` (x, y, z), int64: ``floor((p - low) / size)`` as IEEE
+        float32 division gives it (spconv's), clamped below the upper edge, decided by exact comparisons.
+
+        The quotient is only a guess, one cell off at most however the runtime divides; each axis's guess is then
+        set right against :func:`cell_thresholds`."""
+        guess = torch.floor((xyz - self.low) / self.size).long()
+        axes = []
+        for axis, table in enumerate((self.thresholds_x, self.thresholds_y, self.thresholds_z)):
+            count = table.shape[0] - 1
+            c = torch.clamp(guess[:, axis], 0, count - 1)
+            p = xyz[:, axis]
+            c = c + (p >= table.index_select(0, c + 1)).long() - (p < table.index_select(0, c)).long()
+            axes.append(torch.clamp(c, 0, count - 1))
+        return torch.stack(axes, dim=1)
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if points.ndim != 2 or points.shape[1] < 4:
@@ -52,9 +110,7 @@ class Voxelizer(nn.Module):
             inside = inside & (xyz[:, axis] >= self.low[axis]) & (xyz[:, axis] < self.high[axis])
         points = points.index_select(0, torch.nonzero(inside).squeeze(1))
         num_points = points.shape[0]
-        # Offsets are >= 0 here, so truncation is floor; the clamp guards the rounding at the upper edge.
-        cell = ((points[:, :3] - self.low) / self.size).long()
-        cell = torch.minimum(cell, self.cells - 1)
+        cell = self._cells(points[:, :3])
         size_x, size_y, size_z = self.config.grid_size
 
         # Compact ids of the occupied bird's-eye columns (a 1600 x 1408 table is small; the 90M-cell 3-D grid is not).

@@ -19,7 +19,8 @@ from tadp.core.points import as_points
 from .contract import check_contract
 from .metadata import ModelMetadata
 
-__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available"]
+__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available", "compile_for_cpu", "run_all",
+           "read_metadata_props"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
 _ELEMENT_TYPES = {"f32": "tensor(float)", "i64": "tensor(int64)", "i32": "tensor(int32)", "f16": "tensor(float16)",
@@ -69,6 +70,29 @@ def read_metadata_props(path: Path) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
+def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32"):
+    """An OpenVINO ``CompiledModel`` of the ONNX file for the CPU, its contract checked first."""
+    if precision not in OPENVINO_PRECISIONS:
+        raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
+    try:
+        import openvino as ov
+    except ImportError as error:
+        raise ImportError("runtime 'openvino' needs OpenVINO: pip install 'tadp[openvino]'") from error
+    core = ov.Core()
+    model = core.read_model(str(path))
+    check_contract(_Interface(model))
+    config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
+    if threads:
+        config["INFERENCE_NUM_THREADS"] = int(threads)
+    return core.compile_model(model, "CPU", config)
+
+
+def run_all(compiled, points: np.ndarray) -> list[np.ndarray]:
+    """Every output of ``compiled`` for one cloud, in the graph's order."""
+    request = compiled.create_infer_request()  # one per call: requests are not shared across threads
+    return [np.asarray(t) for t in request.infer({"points": as_points(points)}).to_tuple()]
+
+
 class OpenVinoBackend:
     """A ``tadp export`` file compiled by OpenVINO for the CPU, its contract checked and its metadata read.
 
@@ -77,36 +101,22 @@ class OpenVinoBackend:
         precision: ``f32`` or ``bf16`` (the floating-point arithmetic; see the module docstring).
     Raises:
         ImportError: OpenVINO is not installed (``pip install 'tadp[openvino]'``).
-        ContractError, ValueError: as :class:`~tadp.runtime.detector.OnnxBackend`.
+        ContractError, ValueError: as :class:`~tadp.runtime.detector.OnnxBackend`; ValueError also for a
+            precision OpenVINO lacks.
     """
 
     name = "openvino"
 
     def __init__(self, path: str | Path, threads: int | None = None, precision: str = "f32"):
-        if precision not in OPENVINO_PRECISIONS:
-            raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
-        try:
-            import openvino as ov
-        except ImportError as error:
-            raise ImportError("runtime 'openvino' needs OpenVINO: pip install 'tadp[openvino]'") from error
         self.path = Path(path)
+        self.compiled = compile_for_cpu(self.path, threads, precision)
         self.sha256 = hashlib.sha256(self.path.read_bytes()).hexdigest()
         self.precision = precision
-        core = ov.Core()
-        model = core.read_model(str(self.path))
-        check_contract(_Interface(model))
-        config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
-        if threads:
-            config["INFERENCE_NUM_THREADS"] = int(threads)
-        self.compiled = core.compile_model(model, "CPU", config)
-        self._outputs = [self.compiled.output(name) for name in ("boxes", "scores", "labels")]
         self.metadata = ModelMetadata.from_props(read_metadata_props(self.path))
         self.post = self.metadata.post
         self.weights = self.metadata.weights
 
     def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The graph's outputs before NMS: boxes ``[M, 7]``, scores ``[M]``, labels ``[M]`` (int64)."""
-        request = self.compiled.create_infer_request()  # one per call: requests are not shared across threads
-        result = request.infer({"points": as_points(points)})
-        boxes, scores, labels = (np.asarray(result[port]) for port in self._outputs)
+        boxes, scores, labels = run_all(self.compiled, points)[:3]  # the contract's first three outputs
         return boxes.astype(np.float32, copy=False), scores.astype(np.float32, copy=False), labels.astype(np.int64)

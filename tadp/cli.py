@@ -175,7 +175,8 @@ def _parity(args: argparse.Namespace) -> int:
     if checkpoint is None:
         meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
         checkpoint = _default_checkpoint(meta.preset) if meta.checkpoint_sha256 else None
-    report = run_parity(args.onnx, clouds, checkpoint=checkpoint, tolerance=args.tolerance, threads=args.threads)
+    report = run_parity(args.onnx, clouds, checkpoint=checkpoint, tolerance=args.tolerance, threads=args.threads,
+                        runtime=args.runtime, precision=args.precision)
     print(report.summary())
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
@@ -373,7 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
     parity.add_argument("--checkpoint", default=None, help="the checkpoint the file was exported from")
     parity.add_argument("--frames", nargs="*", default=None, help="KITTI .bin files (default: $TADP_KITTI_DIR)")
     parity.add_argument("--no-robustness", action="store_true", help="skip the empty / NaN / over-cap clouds")
-    parity.add_argument("--tolerance", type=float, default=1e-4)
+    parity.add_argument("--tolerance", type=float, default=None,
+                        help="stage bound (default: the precision's gate: f32 1e-4, bf16 0.25; int8 files: none)")
+    parity.add_argument("--runtime", choices=("onnxruntime", "openvino"), default="onnxruntime")
+    parity.add_argument("--precision", choices=("f32", "bf16"), default="f32", help="bf16: with --runtime openvino")
     parity.add_argument("--threads", type=int, default=2)
     parity.add_argument("--report", default=None, help="write the JSON report here")
     parity.set_defaults(run=_parity)
