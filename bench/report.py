@@ -32,6 +32,16 @@ def to_markdown(report: dict) -> str:
             rate = gflop / (onnx_ms / 1e3) if onnx_ms > 0 and gflop else 0.0
             lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if eager is None else f'{eager:.1f}'} | "
                          f"{gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
+    if "runtimes" in report:
+        combos = report["runtimes"]
+        clouds = list(next(iter(combos.values()))) if combos else []
+        base = combos.get("fp32 onnxruntime f32", {})
+        lines += ["", "File x runtime x precision (graph end to end, ms; speed-up against the float32 file in "
+                      "onnxruntime):", "", "| cloud | " + " | ".join(combos) + " |", "|---|" + "---|" * len(combos)]
+        for cloud in clouds:
+            cells = [f"{ms[cloud]:.0f} ({base[cloud] / ms[cloud]:.2f}x)" if cloud in base else f"{ms[cloud]:.0f}"
+                     for ms in combos.values()]
+            lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
     if "service" in report:
         s = report["service"]
         lines += ["", f"Service (real uvicorn process, one frame per request, default settings; peak RSS "

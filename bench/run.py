@@ -5,6 +5,7 @@
   CPU kernels are wrong with more) and our ops in PyTorch;
 * FLOPs per stage and achieved GFLOP/s against this machine's fp32 GEMM peak, measured in the same run;
 * cost against the work: full sweeps range-cropped to 5k..120k points, with active voxels;
+* the file x runtime x precision: float32 and int8 files on onnxruntime and OpenVINO (f32, bf16), end to end;
 * the service: latency percentiles and requests per second at 1, 2 and 4 concurrent clients against a real
   uvicorn process, and its peak resident memory.
 
@@ -29,6 +30,7 @@ from .load import serve_and_load
 from .peak import gemm_peak
 from .profile import onnx_worker
 from .report import to_markdown
+from .runtimes import runtime_worker
 from .spconv_twin import backbone_vs_spconv
 from .timing import median_ms
 
@@ -36,7 +38,7 @@ __all__ = ["run_benchmark", "to_markdown", "median_ms"]
 
 
 def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndarray], threads: int = 2,
-                  repeat: int = 5, quick: bool = False, service_requests: int = 10) -> dict:
+                  repeat: int = 5, quick: bool = False, service_requests: int = 10, runtimes: bool = True) -> dict:
     import torch
 
     from tadp.core.nms import rotated_nms
@@ -65,8 +67,16 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
         production, profiling = str(Path(tmp) / "model.onnx"), str(Path(tmp) / "profiling.onnx")
         export_onnx(model, production, frame_points, checkpoint=checkpoint)
         export_onnx(model, profiling, frame_points, checkpoint=checkpoint, simplify=False)
+        files = {"fp32": production}
+        if runtimes:
+            from tadp.export.quantize import calibration_clouds, quantize_int8
+
+            files["int8"] = str(Path(tmp) / "model.int8.onnx")
+            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16))
         with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
             onnx_times = pool.submit(onnx_worker, production, profiling, clouds, threads, repeat).result()
+            if runtimes:
+                report["runtimes"] = pool.submit(runtime_worker, files, frames, threads, repeat).result()
 
         rows = {}
         for name, points in clouds.items():

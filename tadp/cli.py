@@ -33,6 +33,25 @@ def _bench_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _accuracy(args: argparse.Namespace) -> int:
+    import json
+    import os
+    from pathlib import Path
+
+    from tadp.bench.accuracy import compare_runtimes, to_markdown
+
+    files = {"fp32": args.onnx} | ({"int8": args.int8} if args.int8 else {})
+    kitti = args.kitti or os.environ.get("TADP_KITTI_DIR") or None
+    report = compare_runtimes(files, args.val, kitti, val_frames=args.val_frames, threads=args.threads)
+    markdown = to_markdown(report)
+    print(markdown)
+    for path, text in ((args.json, json.dumps(report, indent=1)), (args.markdown, markdown + "\n")):
+        if path:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(path).write_text(text)
+    return 0
+
+
 def _scan_stats(args: argparse.Namespace) -> int:
     from tadp.models.training.scan_stats import format_comparison, scan_stats
 
@@ -341,6 +360,18 @@ def build_parser() -> argparse.ArgumentParser:
     bench_train.add_argument("--json", default=None)
     bench_train.add_argument("--markdown", default=None)
     bench_train.set_defaults(run=_bench_train)
+
+    accuracy = commands.add_parser(
+        "accuracy", help="every runtime x precision against float32 onnxruntime: boxes matched, AP40, real recall")
+    accuracy.add_argument("--onnx", default=DEFAULT_ONNX, help="the float32 file (the reference)")
+    accuracy.add_argument("--int8", default=None, help="its int8 file (tadp export --precision int8)")
+    accuracy.add_argument("--val", required=True, help="held-out synthetic split (KITTI format)")
+    accuracy.add_argument("--val-frames", type=int, default=None, help="its first N frames (default: all)")
+    accuracy.add_argument("--kitti", default=None, help="real frames for the recall (default: $TADP_KITTI_DIR)")
+    accuracy.add_argument("--threads", type=int, default=2)
+    accuracy.add_argument("--json", default=None)
+    accuracy.add_argument("--markdown", default=None)
+    accuracy.set_defaults(run=_accuracy)
 
     stats = commands.add_parser(
         "scan-stats", help="compare KITTI-format folders (e.g. synthetic and real): points per car by range, "

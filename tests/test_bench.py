@@ -29,5 +29,14 @@ def test_quick_benchmark(kitti_dir):
         assert 0 < s["p50_ms"] <= s["p95_ms"] <= s["p99_ms"] and s["requests_per_s"] > 0
     assert service["peak_rss_mb"] > 50
     assert len(service["mixed_rss_mb"]) == 1 and 50 < service["mixed_rss_mb"][0] <= service["peak_rss_mb"]
+    # Every file x runtime x precision that can run here was timed on every frame.
+    from tadp.runtime.openvino_backend import openvino_available
+
+    expected = {"fp32 onnxruntime f32", "int8 onnxruntime f32"}
+    if openvino_available():
+        expected |= {f"{f} openvino {p}" for f in ("fp32", "int8") for p in ("f32", "bf16")}
+    assert set(report["runtimes"]) == expected
+    assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
+    assert "int8 onnxruntime f32" in table
