@@ -12,6 +12,7 @@ export TADP_KITTI_DIR
 
 PRESET ?= tadp_lite_kitti_car
 ONNX := artifacts/$(PRESET).onnx
+INT8 := artifacts/$(PRESET).int8.onnx
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -44,12 +45,15 @@ bench: $(STAMP)
 	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
 	  --json artifacts/bench.json --markdown artifacts/bench.md
 
-# The shipped checkpoint's recipe (see the model card in README.md): data, then a time-bounded run.
+# The shipped checkpoint's recipe (see the model card in README.md): data, then the bf16 run. It resumes from
+# runs/$(PRESET)/last.safetensors (weights, optimizer moments, position in the epoch), so it can be run in parts.
+TRAIN_MINUTES ?= 600
 train: $(STAMP)
-	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
-	$(BIN)/tadp synth --out runs/synth/train --frames 1600 --seed 0
-	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --out runs/$(PRESET) \
-	  --epochs 4 --lr-decay-every 1 --batch-size 4 --threads 1 --max-minutes 95 --seed 0
+	test -f runs/synth/val/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
+	test -f runs/synth/train/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0
+	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --val runs/synth/val --val-frames 100 \
+	  --out runs/$(PRESET) --epochs 14 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
+	  --precision bf16 --gt-sampling 15 --max-minutes $(TRAIN_MINUTES) --resume
 
 # The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
 card: $(ONNX)
@@ -59,3 +63,6 @@ card: $(ONNX)
 	$(BIN)/tadp detect $(TADP_KITTI_DIR)/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/kitti \
 	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png
 	$(BIN)/tadp eval --gt $(TADP_KITTI_DIR) --pred runs/card/kitti --json runs/card/kitti-eval.json
+	$(BIN)/tadp export --preset $(PRESET) --precision int8 --out $(INT8)
+	$(BIN)/tadp accuracy --onnx $(ONNX) --int8 $(INT8) --val runs/synth/val --json runs/card/accuracy.json \
+	  --markdown runs/card/accuracy.md

@@ -51,6 +51,9 @@ class PostProcessing:
     score_threshold: float
     nms_iou: float
     max_detections: int
+    # The operating point a request gets when it names no threshold: chosen on a held-out split at export
+    # (``tadp export --choose-threshold-on``) and recorded in the file; None: the graph's own threshold.
+    operating_threshold: float | None = None
 
 
 @dataclass
@@ -123,12 +126,15 @@ class Pipeline:
     def detect(self, points, score_threshold: float | None = None, nms_iou: float | None = None,
                max_detections: int | None = None) -> DetectionResult:
         """Boxes after NMS, best first. ``points``: any ``[N, >= 4]`` array (extra columns dropped; non-finite
-        points dropped and counted). ``score_threshold`` can only raise the graph's own threshold."""
+        points dropped and counted). ``score_threshold`` can only raise the graph's own threshold; without it,
+        the file's operating threshold applies where it records one."""
         received = np.asarray(points)
         cloud, dropped = prepare_points(received)
         start = time.perf_counter()
         boxes, scores, labels = self.backend.raw(cloud)
         inference = time.perf_counter()
+        if score_threshold is None:
+            score_threshold = self.post.operating_threshold
         boxes, scores, labels = postprocess(np.asarray(boxes), np.asarray(scores), np.asarray(labels), self.post,
                                             score_threshold=score_threshold, nms_iou=nms_iou,
                                             max_detections=max_detections)

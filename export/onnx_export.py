@@ -150,7 +150,21 @@ def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: i
                                      "onnxsim": onnxsim.__version__, "opset": OPSET}),
         "tadp.contract": json.dumps({"inputs": {"points": ["num_points", 4]},
                                      "outputs": {o.name: list(o.dims) for o in OUTPUTS}}),
+        **_checkpoint_operating_threshold(checkpoint),
     }
+
+
+def _checkpoint_operating_threshold(checkpoint: str | Path | None) -> dict[str, str]:
+    """The operating threshold a ``.safetensors`` checkpoint records (``tadp.operating_threshold``, chosen on a
+    held-out split by :mod:`tadp.export.threshold`), to carry into the file."""
+    if checkpoint is None or Path(checkpoint).suffix != ".safetensors":
+        return {}
+    from safetensors import safe_open
+
+    with safe_open(str(checkpoint), "pt") as f:
+        metadata = f.metadata() or {}
+    key = "tadp.operating_threshold"
+    return {key: metadata[key]} if key in metadata else {}
 
 
 def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,

@@ -25,12 +25,14 @@ class ModelMetadata:
     versions: dict
     config: dict
     raw: dict
+    operating_threshold: dict | None = None  # {"value", "chosen_on", ...} when tadp export chose one
     precision: str = "fp32"  # of the file's arithmetic: fp32, or int8 (QDQ) from tadp export --precision int8
     calibration: dict | None = None  # int8 only: the calibration set and method
 
     @property
     def post(self) -> PostProcessing:
-        return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections)
+        operating = self.operating_threshold["value"] if self.operating_threshold else None
+        return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections, operating)
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
@@ -52,6 +54,8 @@ class ModelMetadata:
             versions=json.loads(props.get("tadp.versions", "{}")),
             config=json.loads(props["tadp.config"]),
             raw=dict(props),
+            operating_threshold=(json.loads(props["tadp.operating_threshold"])
+                                 if "tadp.operating_threshold" in props else None),
             precision=props.get("tadp.precision", "fp32"),
             calibration=json.loads(props["tadp.calibration"]) if "tadp.calibration" in props else None,
         )

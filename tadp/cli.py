@@ -152,11 +152,13 @@ def _export(args: argparse.Namespace) -> int:
     # `make export` independent of the KITTI data.
     points, _ = generate_frame(0)
     points = points[fov_mask(points, KITTI_CALIBRATION)]
-    if args.precision == "fp32":
+    if getattr(args, "precision", "fp32") == "fp32":
         out = args.out or f"artifacts/{args.preset}.onnx"
         report = export_onnx(model, out, points, checkpoint=checkpoint)
         print(report.summary())
         print(f"weights: {report.metadata['tadp.weights']}")
+        _operating_threshold(out, getattr(args, "choose_threshold_on", None),
+                             checkpoint if getattr(args, "record_in_checkpoint", False) else None)
         return 0
     import tempfile
     from pathlib import Path
@@ -171,7 +173,24 @@ def _export(args: argparse.Namespace) -> int:
         report = quantize_int8(fp32, out, clouds, method=args.calibration_method,
                                calibration=calibration_record(len(clouds)))
     print(report.summary())
+    _operating_threshold(out, args.choose_threshold_on)
     return 0
+
+
+def _operating_threshold(path: str, split: str | None, checkpoint=None) -> None:
+    if split is None:
+        return
+    from tadp.export.threshold import choose_operating_threshold, record_in_checkpoint, write_operating_threshold
+
+    record = choose_operating_threshold(path, split)
+    write_operating_threshold(path, record)
+    if checkpoint is not None:
+        record_in_checkpoint(checkpoint, record)
+        print(f"recorded in {checkpoint}: later exports of it carry the threshold")
+    best = record["at_value"]
+    print(f"operating threshold {record['value']} (chosen on {record['frames']} frames of {split}: "
+          f"{best['found']} of {best['total']} cars found, {best['false_positives']} false positives, "
+          f"F1 {best['f1']:.3f})")
 
 
 def _parity(args: argparse.Namespace) -> int:
@@ -251,7 +270,7 @@ def _load_for_serving(settings, explicit_path: bool):
             raise _Refusal(f"no such file: {path}; make one with `make export` or `tadp export --preset NAME "
                            f"--out {path}`")
         print(f"{path} is missing: exporting {DEFAULT_PRESET} first (make export)", file=sys.stderr)
-        _export(argparse.Namespace(preset=DEFAULT_PRESET, checkpoint=None, out=str(path), precision="fp32"))
+        _export(argparse.Namespace(preset=DEFAULT_PRESET, checkpoint=None, out=str(path)))
     if path.is_dir():
         raise _Refusal(f"{path} is a folder, not an ONNX file")
     try:
@@ -396,6 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
                              "generated scans; the integer plumbing stays exact")
     export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
+    export.add_argument("--choose-threshold-on", default=None, metavar="DIR",
+                        help="a held-out split (KITTI format; the synthetic validation frames, never the test "
+                             "frames): the F1-best score threshold is recorded as the file's operating threshold")
+    export.add_argument("--record-in-checkpoint", action="store_true",
+                        help="with --choose-threshold-on: also record it in the .safetensors checkpoint")
     export.add_argument("--calibration-method", choices=("moving-average", "minmax"), default="moving-average",
                         help="int8: activation ranges by moving-average or plain min / max over the frames")
     export.set_defaults(run=_export)
