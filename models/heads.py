@@ -35,11 +35,11 @@ class HeadMaps:
 
 
 def _float32(*maps: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """The head's raw maps in float32. Under bf16 autocast (training) the convolutions return bfloat16, whose
-    8-bit mantissa rounds a probability of 1 - 1e-6 to 1 and the focal loss to infinity; the final sigmoids,
-    the deformable sampling offsets and the losses are computed in float32. A float32 graph (export) is
-    unchanged: the dtype is known at trace time, so no cast is recorded."""
-    return tuple(m if m.dtype == torch.float32 else m.float() for m in maps)
+    """The head's raw maps at least float32. Under bf16 autocast (training) the convolutions return bfloat16,
+    whose 8-bit mantissa rounds a probability of 1 - 1e-6 to 1 and the focal loss to infinity; the final
+    sigmoids, the deformable sampling offsets and the losses are computed in float32. A float32 (export) or
+    float64 (reference tests) graph is unchanged: the dtype is known at trace time, so no cast is recorded."""
+    return tuple(m.float() if m.dtype in (torch.bfloat16, torch.float16) else m for m in maps)
 
 
 class AnchorHeadSingle(nn.Module):

@@ -285,3 +285,27 @@ def test_memory_stays_flat(server, kitti_dir):
         after = resident_mb(process.pid)
     print(f"resident memory {before:.0f} MB -> {after:.0f} MB over 200 requests")
     assert after - before < 50
+
+
+def test_openvino_runtime_serves_the_same_contract(shipped_onnx, frame, client):
+    """TADP_RUNTIME=openvino: the same endpoints and boxes as onnxruntime (f32), the runtime named in /v1/model;
+    a precision the runtime lacks is a settings error."""
+    from tadp.runtime.openvino_backend import openvino_available
+
+    with pytest.raises(ValueError, match="needs runtime openvino"):
+        Settings(model_path=str(shipped_onnx[0]), runtime="onnxruntime", precision="bf16")
+    info = client.get("/v1/model").json()
+    assert info["runtime"] == "onnxruntime" and info["precision"] == "f32" and info["file_precision"] == "fp32"
+    if not openvino_available():
+        pytest.skip("OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
+    reference = still_serving(client, frame)
+    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, runtime="openvino", precision="f32")
+    with TestClient(create_app(settings)) as openvino:
+        info = openvino.get("/v1/model").json()
+        assert info["runtime"] == "openvino" and info["precision"] == "f32"
+        served = still_serving(openvino, frame)
+        assert len(served["boxes"]) == len(reference["boxes"])
+        for a, b in zip(served["boxes"], reference["boxes"]):
+            assert a["label"] == b["label"] and abs(a["score"] - b["score"]) < 5e-4
+            assert max(abs(a[k] - b[k]) for k in ("x", "y", "z", "l", "w", "h")) < 1e-3
+        assert_error(openvino.post("/detect", content=b"\x00" * 5, headers=OCTET), 422, "bad_cloud")
