@@ -23,7 +23,8 @@ from tadp.runtime.contract import OUTPUTS
 
 from .adapters import PredictAdapter, StagesAdapter
 
-__all__ = ["ExportReport", "ExportError", "export_onnx", "file_sha256", "STANDARD_DOMAINS", "OPSET"]
+__all__ = ["ExportReport", "ExportError", "export_onnx", "file_sha256", "save_checked", "STANDARD_DOMAINS",
+           "OPSET"]
 
 OPSET = 18
 STANDARD_DOMAINS = {"", "ai.onnx"}
@@ -167,6 +168,19 @@ def _checkpoint_operating_threshold(checkpoint: str | Path | None) -> dict[str, 
     return {key: metadata[key]} if key in metadata else {}
 
 
+def save_checked(model: onnx.ModelProto, path: str | Path, metadata: dict[str, str], check: bool = True) -> None:
+    """Replace the file's ``metadata_props`` by ``metadata``, save, and run ``onnx.checker`` (full check)."""
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+    if check:
+        try:
+            onnx.checker.check_model(str(path), full_check=True)
+        except onnx.checker.ValidationError as error:
+            raise ExportError(f"onnx.checker rejected {path}: {error}") from error
+
+
 def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
                 checkpoint: str | Path | None = None, seed: int = 0, stages: bool = False,
                 simplify: bool = True) -> ExportReport:
@@ -208,16 +222,9 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
     domains = {node.domain for node in onnx_model.graph.node}
     if not domains <= STANDARD_DOMAINS:
         raise ExportError(f"non-standard operator domains in the graph: {sorted(domains - STANDARD_DOMAINS)}")
-    del onnx_model.metadata_props[:]
     metadata = _metadata(model, checkpoint, seed)
-    for key, value in metadata.items():
-        onnx_model.metadata_props.add(key=key, value=value)
     onnx_model.producer_name = "tadp"
     onnx_model.producer_version = tadp.__version__
-    onnx.save(onnx_model, str(path))
-    try:
-        onnx.checker.check_model(str(path), full_check=True)
-    except onnx.checker.ValidationError as error:
-        raise ExportError(f"onnx.checker rejected {path}: {error}") from error
+    save_checked(onnx_model, path, metadata)
     operators = dict(collections.Counter(node.op_type for node in onnx_model.graph.node))
     return ExportReport(path, time.perf_counter() - start, path.stat().st_size, operators, simplifier, metadata)

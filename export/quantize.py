@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256
+from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
 __all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "QUANTIZED_OPS", "calibration_record", "QuantizeReport", "calibration_clouds", "float_kept_nodes",
            "quantize_int8"]
@@ -154,16 +154,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
               "weights": "int8 per-channel symmetric", "operators": list(QUANTIZED_OPS), "float32_nodes": kept}
     props.update({"tadp.precision": "int8", "tadp.calibration": json.dumps(record),
                   "tadp.float32_sha256": file_sha256(fp32_path)})
-    del model.metadata_props[:]
-    for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
     model.producer_name = source.producer_name
     model.producer_version = source.producer_version
-    onnx.save(model, str(out_path))
-    try:
-        onnx.checker.check_model(str(out_path), full_check=True)
-    except onnx.checker.ValidationError as error:
-        raise ExportError(f"onnx.checker rejected {out_path}: {error}") from error
+    save_checked(model, out_path, props)
     return QuantizeReport(out_path, out_path.stat().st_size, quantized, props, kept)
 
 

@@ -67,13 +67,12 @@ def choose_operating_threshold(onnx_path: str | Path, split: str | Path, threads
 
 def write_operating_threshold(onnx_path: str | Path, record: dict) -> None:
     """Record ``record`` (from :func:`choose_operating_threshold`) in the file's metadata, in place."""
+    from .onnx_export import save_checked
+
     model = onnx.load(str(onnx_path))
     props = {p.key: p.value for p in model.metadata_props}
     props["tadp.operating_threshold"] = json.dumps(record)
-    del model.metadata_props[:]
-    for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
-    onnx.save(model, str(onnx_path))
+    save_checked(model, onnx_path, props, check=False)  # only the metadata changed
 
 
 def record_in_checkpoint(checkpoint: str | Path, record: dict) -> None:
