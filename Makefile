@@ -51,6 +51,11 @@ TRAIN_MINUTES ?= 600
 train: $(STAMP)
 	test -f runs/synth/val/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
 	test -f runs/synth/train/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0
+	# A fresh checkout goes on from the committed checkpoint (weights, Adam moments, step and epoch position).
+	test -f runs/$(PRESET)/last.safetensors || ! test -f checkpoints/$(PRESET).optim.safetensors || \
+	  (mkdir -p runs/$(PRESET) && cp checkpoints/$(PRESET).safetensors runs/$(PRESET)/last.safetensors && \
+	   cp checkpoints/$(PRESET).optim.safetensors runs/$(PRESET)/last.optim.safetensors && \
+	   cp checkpoints/$(PRESET).training.json runs/$(PRESET)/last.json)
 	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --val runs/synth/val --val-frames 100 \
 	  --out runs/$(PRESET) --epochs 14 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
 	  --precision bf16 --gt-sampling 15 --max-minutes $(TRAIN_MINUTES) --resume

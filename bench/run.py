@@ -72,7 +72,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             from tadp.export.quantize import calibration_clouds, quantize_int8
 
             files["int8"] = str(Path(tmp) / "model.int8.onnx")
-            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16))
+            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16), scope="all")
         with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
             onnx_times = pool.submit(onnx_worker, production, profiling, clouds, threads, repeat).result()
             if runtimes:

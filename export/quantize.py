@@ -23,11 +23,16 @@ import onnx
 
 from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
-__all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "QUANTIZED_OPS", "calibration_record", "QuantizeReport", "calibration_clouds", "float_kept_nodes",
+__all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "QUANTIZED_OPS", "SCOPES", "calibration_record", "QuantizeReport", "calibration_clouds", "float_kept_nodes",
            "quantize_int8"]
 
 CALIBRATION_SEED = 500_000  # training uses seeds 0.., validation 100000..; calibration its own range
 QUANTIZED_OPS = ("Conv", "ConvTranspose", "MatMul")
+# What int8 covers: "sparse", the sparse backbone's gather-GEMMs (MatMul), whose activations stay within a few
+# hundred; "all", the dense 2-D network too. The shipped checkpoint's neck and head reach +-175,000 on some frames
+# against +-20 on others (p99.9 up to 12,000), which one per-tensor int8 scale cannot hold: measured 1 of 1,722
+# validation boxes kept with "all", 127 of 128 with "sparse".
+SCOPES = {"sparse": ("MatMul",), "all": QUANTIZED_OPS}
 CALIBRATION_METHODS = ("moving-average", "minmax")
 
 
@@ -111,14 +116,14 @@ def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = Tr
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.ndarray] | None = None, *,
                   method: str = "moving-average", calibration: dict | None = None, keep_first: bool = True,
-                  keep_last: bool = True) -> QuantizeReport:
+                  keep_last: bool = True, scope: str = "sparse") -> QuantizeReport:
     """Quantize the ``tadp export`` file ``fp32_path`` to ``out_path``.
 
     ``clouds``: calibration inputs (default: :func:`calibration_clouds`); ``method``: activation ranges from
     ``moving-average`` min / max over the calibration frames (an outlier frame moves them by 1 %) or the plain
     ``minmax`` over all of them (onnxruntime's histogram methods need equal shapes across frames, which a
     point-cloud graph never has); ``calibration``: what to record about the clouds in the metadata;
-    ``keep_first`` / ``keep_last``: see :func:`float_kept_nodes`.
+    ``keep_first`` / ``keep_last``: see :func:`float_kept_nodes`; ``scope``: see :data:`SCOPES`.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -126,6 +131,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     if clouds is None:
         clouds = calibration_clouds()
         calibration = calibration_record(len(clouds))
+    if scope not in SCOPES:
+        raise ValueError(f"int8 scope must be one of {sorted(SCOPES)}, got {scope!r}")
+    operators = SCOPES[scope]
     if method not in CALIBRATION_METHODS:
         raise ValueError(f"calibration method must be one of {CALIBRATION_METHODS}, got {method!r}")
     averaging = {"CalibMovingAverage": True, "CalibMovingAverageConstant": 0.01} if method == "moving-average" else {}
@@ -139,7 +147,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
         staged = Path(scratch) / "int8.onnx"
         quantize_static(
             str(fp32_path), str(staged), _Frames(clouds), quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=list(QUANTIZED_OPS), per_channel=True, activation_type=QuantType.QInt8,
+            op_types_to_quantize=list(operators), per_channel=True, activation_type=QuantType.QInt8,
             weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=kept,
             extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1}, **averaging},
         )
@@ -151,7 +159,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     if not quantized:
         raise ExportError("quantization changed no operator (no Conv, ConvTranspose or MatMul with a float input)")
     record = {**(calibration or {"frames": len(clouds)}), "method": method, "activations": "int8 per-tensor",
-              "weights": "int8 per-channel symmetric", "operators": list(QUANTIZED_OPS), "float32_nodes": kept}
+              "weights": "int8 per-channel symmetric", "scope": scope, "operators": list(operators),
+              "float32_nodes": kept}
     props.update({"tadp.precision": "int8", "tadp.calibration": json.dumps(record),
                   "tadp.float32_sha256": file_sha256(fp32_path)})
     model.producer_name = source.producer_name

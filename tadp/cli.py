@@ -171,7 +171,7 @@ def _export(args: argparse.Namespace) -> int:
         print(export_onnx(model, fp32, points, checkpoint=checkpoint).summary())
         clouds = calibration_clouds(args.calibration_frames)
         report = quantize_int8(fp32, out, clouds, method=args.calibration_method,
-                               calibration=calibration_record(len(clouds)))
+                               calibration=calibration_record(len(clouds)), scope=args.int8_scope)
     print(report.summary())
     _operating_threshold(out, args.choose_threshold_on)
     return 0
@@ -415,6 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
                              "generated scans; the integer plumbing stays exact")
     export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
+    export.add_argument("--int8-scope", choices=("sparse", "all"), default="sparse",
+                        help="int8: the sparse gather-GEMMs only (default), or the dense 2-D network too (see "
+                             "README: the shipped checkpoint's activation ranges defeat per-tensor int8 there)")
     export.add_argument("--choose-threshold-on", default=None, metavar="DIR",
                         help="a held-out split (KITTI format; the synthetic validation frames, never the test "
                              "frames): the F1-best score threshold is recorded as the file's operating threshold")
