@@ -21,7 +21,7 @@ def _run(preset: str, data: str | Path, precision: str, steps: int, threads: int
          gt_sampling: int, database=None) -> dict:
     from tadp.models.build import build_model
     from tadp.models.training.dataset import KittiDataset
-    from tadp.models.training.train import TrainConfig, _channels_last, _training_sample, training_step
+    from tadp.models.training.train import TrainConfig, dense_channels_last, training_sample, training_step
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -29,14 +29,14 @@ def _run(preset: str, data: str | Path, precision: str, steps: int, threads: int
     dataset = KittiDataset(data)
     model = build_model(preset, seed=seed).train()
     if precision == "bf16":
-        _channels_last(model)
+        dense_channels_last(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     order = np.random.default_rng([seed, 0]).permutation(len(dataset))
     losses, seconds, frames = [], [], 0
     for step in range(steps):
         rng = np.random.default_rng([seed, 0, step])
         batch = order[(step * config.batch_size) % len(order):][:config.batch_size]
-        samples = [_training_sample(dataset[int(i)], database, config, rng) for i in batch]
+        samples = [training_sample(dataset[int(i)], database, config, rng) for i in batch]
         started = time.perf_counter()
         terms = training_step(model, optimizer, samples, config)
         seconds.append(time.perf_counter() - started)

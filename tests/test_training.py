@@ -185,14 +185,14 @@ def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
     """The shipped preset under bf16 autocast (channels-last 2-D part): float32 head maps, finite losses within
     a few per cent of the fp32 losses from the same weights on the same batch, and finite gradients."""
     from tadp.models import build_model
-    from tadp.models.training.train import _channels_last, compute_losses
+    from tadp.models.training.train import dense_channels_last, compute_losses
 
     samples = _synthetic_batch(tmp_path)
     clouds = [torch.from_numpy(s.points) for s in samples]
     model = build_model("tadp_lite_kitti_car", seed=0).train()
     reference = compute_losses(model, model(clouds), samples, model_weights := __import__(
         "tadp.models.training.losses", fromlist=["LossWeights"]).LossWeights())
-    _channels_last(model)
+    dense_channels_last(model)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         maps = model(clouds, memory_format=torch.channels_last)
     assert all(t.dtype == torch.float32 for t in (maps.cls_probs, maps.box, maps.dir, maps.iou))

@@ -24,7 +24,7 @@ from .synth import ELEVATIONS
 from .targets import assign_targets, direction_targets
 
 __all__ = ["TrainConfig", "PRECISIONS", "compute_losses", "train", "save_checkpoint", "load_training_state",
-           "training_step"]
+           "training_step", "training_sample", "dense_channels_last"]
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -184,7 +184,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         val = KittiDataset(data, frames[-config.val_frames:])
     model = build_model(preset, seed=config.seed).train()
     if config.precision == "bf16":
-        _channels_last(model)
+        dense_channels_last(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     database = (ObjectDatabase.from_dataset(dataset, progress=progress) if config.gt_sampling_target else None)
     if database is not None:
@@ -212,7 +212,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         bar = iterator_factory(list(enumerate(batches))[done:], desc=f"epoch {epoch + 1}/{config.epochs}")
         for index, batch in bar:
             rng = np.random.default_rng([config.seed, epoch, index])
-            samples = [_training_sample(dataset[int(i)], database, config, rng) for i in batch]
+            samples = [training_sample(dataset[int(i)], database, config, rng) for i in batch]
             losses = training_step(model, optimizer, samples, config)
             state["step"] += 1
             state["epoch_batches"] = index + 1
@@ -242,7 +242,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
     return last
 
 
-def _training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
+def training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
                      rng: np.random.Generator) -> Sample:
     """Ground-truth sampling, sensor noise (beam dropout against the generator's HDL-64E elevations), then the
     global flip / rotation / scaling."""
@@ -266,7 +266,7 @@ def training_step(model: SingleStageDetector, optimizer: torch.optim.Optimizer, 
     return losses
 
 
-def _channels_last(model: SingleStageDetector) -> None:
+def dense_channels_last(model: SingleStageDetector) -> None:
     """The dense 2-D part's 4-D weights channels-last (the sparse backbone's 5-D weights are left alone)."""
     model.backbone_2d.to(memory_format=torch.channels_last)
     model.dense_head.to(memory_format=torch.channels_last)
