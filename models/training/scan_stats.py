@@ -16,13 +16,14 @@ The real frames are measured, never trained on: this is how the generator is che
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from tadp.core.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_labels, read_points
+
+from .sensor_augment import points_in_boxes
 
 __all__ = ["ScanStats", "scan_stats", "format_comparison", "RANGE_BANDS"]
 
@@ -73,14 +74,6 @@ def _mean(values, fmt: str) -> str:
     return fmt.format(float(np.mean(values))) if len(values) else "-"
 
 
-def _in_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """Mask of ``points [N, >=3]`` inside ``box [7]`` (x, y, z, l, w, h, yaw)."""
-    d = points[:, :3].astype(np.float64) - box[:3]
-    c, s = math.cos(-box[6]), math.sin(-box[6])
-    u, v = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
-    return (np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
-
-
 def _ground_mask(points: np.ndarray) -> np.ndarray:
     cells = np.floor(points[:, :2] / GROUND_CELL).astype(np.int64)
     _, inverse = np.unique(cells, axis=0, return_inverse=True)
@@ -113,10 +106,8 @@ def scan_stats(root: str | Path, frames: list[str] | None = None, classes=("Car"
         if not labels:
             continue
         boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in labels]), calib)
-        on_car = np.zeros(len(points), bool)
-        inside = [_in_box(points, box) for box in boxes]
-        for mask in inside:
-            on_car |= mask
+        inside = points_in_boxes(points, boxes)  # [cars, N]
+        on_car = inside.any(axis=0)
         for obj, box, mask in zip(labels, boxes, inside):
             distance = float(np.hypot(box[0], box[1]))
             band = np.searchsorted(RANGE_BANDS, distance, side="right") - 1
