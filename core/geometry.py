@@ -98,24 +98,30 @@ def _candidate_pairs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.nonzero(dist <= ra[:, None] + rb[None, :] + _EPS)
 
 
-def bev_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise BEV intersection areas ``[N, M]``."""
+# Candidate pairs evaluated at a time: the clipping keeps ~100 float64 values per pair, so dense clusters of boxes
+# (thousands of overlapping pre-NMS boxes) stay within ~150 MB.
+_PAIR_CHUNK = 200_000
+
+
+def _pairwise(a: np.ndarray, b: np.ndarray, pairs_fn) -> np.ndarray:
     a, b = _bev(a).reshape(-1, 5), _bev(b).reshape(-1, 5)
     out = np.zeros((len(a), len(b)))
     if len(a) and len(b):
         i, j = _candidate_pairs(a, b)
-        out[i, j] = polygon_overlap_pairs(a[i], b[j])
+        for start in range(0, len(i), _PAIR_CHUNK):
+            ci, cj = i[start:start + _PAIR_CHUNK], j[start:start + _PAIR_CHUNK]
+            out[ci, cj] = pairs_fn(a[ci], b[cj])
     return out
+
+
+def bev_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise BEV intersection areas ``[N, M]``."""
+    return _pairwise(a, b, polygon_overlap_pairs)
 
 
 def bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise BEV IoU ``[N, M]`` of ``a [N, 5 | 7]`` and ``b [M, 5 | 7]``."""
-    a, b = _bev(a).reshape(-1, 5), _bev(b).reshape(-1, 5)
-    out = np.zeros((len(a), len(b)))
-    if len(a) and len(b):
-        i, j = _candidate_pairs(a, b)
-        out[i, j] = bev_iou_pairs(a[i], b[j])
-    return out
+    return _pairwise(a, b, bev_iou_pairs)
 
 
 def iou_3d(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """The detector's stages, named once. The export adapters, ``tadp info``, the profiler attribution of
 ``tadp bench`` and the parity report all read this table.
 
-``module``: the model attribute that holds the stage's parameters (None: no parameters of its own).
+``modules``: the model attributes that hold the stage's parameters (empty: no parameters of its own; an attribute a
+model does not have, or holds None, counts nothing).
 ``sources``: file names (or path fragments) whose code belongs to the stage; the profiler attributes an
 ONNX node to the stage of the innermost project frame of its stack trace. ``methods``: the detector's methods
 (``models/detector.py``) that run the stage, for code the exporter records no deeper frame of (the BEV map's
@@ -19,21 +20,23 @@ __all__ = ["Stage", "STAGES", "STAGE_NAMES", "STAGE_OUTPUTS", "stage_of_output",
 @dataclass(frozen=True)
 class Stage:
     name: str
-    module: str | None
+    modules: tuple[str, ...]
     sources: tuple[str, ...]
     outputs: tuple[str, ...]
     methods: tuple[str, ...] = ()
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("voxelize", "voxelizer", ("voxelizer.py",), ("voxel_features", "voxel_coords"), ("voxelize",)),
-    Stage("index maps", None, ("index_maps.py",), ()),
-    Stage("sparse backbone", "backbone_3d", ("/sparse/", "sparse_backbone.py"), ("bev_map",), ("bev_map",)),
-    Stage("neck", "backbone_2d", ("tfra.py", "msfa.py", "tadp_neck.py", "second_neck.py", "layers.py"),
+    Stage("voxelize", ("voxelizer",), ("voxelizer.py",), ("voxel_features", "voxel_coords"), ("voxelize",)),
+    Stage("index maps", (), ("index_maps.py",), ()),
+    # PointPillars' pillar net and scatter take the sparse backbone's place.
+    Stage("sparse backbone", ("vfe", "backbone_3d"), ("/sparse/", "sparse_backbone.py", "pillars.py"), ("bev_map",),
+          ("bev_map",)),
+    Stage("neck", ("backbone_2d",), ("tfra.py", "msfa.py", "tadp_neck.py", "second_neck.py", "layers.py"),
           ("neck_features",), ("neck",)),
-    Stage("head", "dense_head", ("heads.py", "deform_conv.py"), ("cls_probs", "box_maps", "dir_maps", "iou_maps"),
-          ("head",)),
-    Stage("decode", None, ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels"),
+    Stage("head", ("dense_head",), ("heads.py", "deform_conv.py"),
+          ("cls_probs", "box_maps", "dir_maps", "iou_maps"), ("head",)),
+    Stage("decode", (), ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels"),
           ("decode", "decode_all", "_scores", "_boxes", "_per_anchor", "gather")),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)

@@ -126,7 +126,8 @@ def _uniform_initializers_to_ops(model: onnx.ModelProto, min_elements: int = 409
     return len(nodes) // 2
 
 
-def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: int) -> dict[str, str]:
+def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: int,
+              source: dict[str, str] | None = None) -> dict[str, str]:
     import onnxruntime
     import onnxsim
 
@@ -149,7 +150,9 @@ def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: i
         "tadp.versions": json.dumps({"tadp": tadp.__version__, "torch": torch.__version__,
                                      "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
                                      "onnxsim": onnxsim.__version__, "opset": OPSET}),
-        "tadp.contract": json.dumps({"inputs": {"points": ["num_points", 4]},
+        "tadp.point_columns": json.dumps(list(config.point_columns)),
+        **({"tadp.source": json.dumps(source)} if source else {}),
+        "tadp.contract": json.dumps({"inputs": {"points": ["num_points", config.point_features]},
                                      "outputs": {o.name: list(o.dims) for o in OUTPUTS}}),
         **_checkpoint_operating_threshold(checkpoint),
     }
@@ -183,12 +186,13 @@ def save_checked(model: onnx.ModelProto, path: str | Path, metadata: dict[str, s
 
 def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
                 checkpoint: str | Path | None = None, seed: int = 0, stages: bool = False,
-                simplify: bool = True) -> ExportReport:
+                simplify: bool = True, source: dict[str, str] | None = None) -> ExportReport:
     """Export ``model`` to ``path``.
 
-    ``example_points [N, 4]`` only drive the trace: the number of points is a dynamic axis (0 included), and
-    every size downstream of it (voxels, sites, detections) is data-dependent in the graph. With ``stages``,
-    the graph also outputs every intermediate stage (for :mod:`tadp.export.parity`)."""
+    ``example_points [N, C]`` (C: the model's point columns) only drive the trace: the number of points is a
+    dynamic axis (0 included), and every size downstream of it (voxels, sites, detections) is data-dependent in
+    the graph. With ``stages``, the graph also outputs every intermediate stage (for :mod:`tadp.export.parity`).
+    ``source``: where the model's config came from (an OpenPCDet YAML's name and sha256), as ``tadp.source``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -222,7 +226,7 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
     domains = {node.domain for node in onnx_model.graph.node}
     if not domains <= STANDARD_DOMAINS:
         raise ExportError(f"non-standard operator domains in the graph: {sorted(domains - STANDARD_DOMAINS)}")
-    metadata = _metadata(model, checkpoint, seed)
+    metadata = _metadata(model, checkpoint, seed, source)
     onnx_model.producer_name = "tadp"
     onnx_model.producer_version = tadp.__version__
     save_checked(onnx_model, path, metadata)

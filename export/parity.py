@@ -140,7 +140,7 @@ class ParityReport:
             if not s.ok:
                 return f"{name} FAILED"
             if name in INTEGER_STAGES:
-                return f"{name} identical"
+                return f"{name} {s.note or 'identical'}"
             if name.startswith("boxes"):
                 return f"{name} matched"
             return f"{name} abs {s.max_abs:.1e} rel {s.max_rel:.1e}"
@@ -198,6 +198,21 @@ def _compare(name: str, got: np.ndarray, expected: np.ndarray, tolerance: float)
     ok = diff <= tolerance or rel <= tolerance
     return StageResult(name, ok, tuple(expected.shape), diff, rel,
                        "" if ok else f"max abs {diff:.3e}, max rel {rel:.3e} > {tolerance:g}")
+
+
+def _compare_labels(got: np.ndarray, expected: np.ndarray, cls_probs: np.ndarray, num_classes: int,
+                    tolerance: float) -> StageResult:
+    """Every anchor's label, where it is decided: an anchor whose two best class probabilities lie within
+    ``tolerance`` of each other (in the reference) may take either class, since the probabilities themselves are
+    only held to ``tolerance``. Every other anchor's label must be identical."""
+    per_anchor = cls_probs[0].transpose(1, 2, 0).reshape(len(expected), num_classes)
+    differ = np.nonzero(got != expected)[0]
+    top2 = np.sort(per_anchor[differ], axis=1)[:, -2:]
+    decided = differ[(top2[:, 1] - top2[:, 0]) > tolerance]
+    ok = len(decided) == 0
+    note = (f"{len(differ)} of {len(expected)} labels differ, all at class ties within {tolerance:g}" if ok else
+            f"{len(decided)} labels differ where the reference's best class leads by more than {tolerance:g}")
+    return StageResult("anchor_labels", ok, tuple(expected.shape), note=note)
 
 
 def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels,
@@ -284,8 +299,11 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
                 got = stages.run(points)[len(OUTPUTS):]
                 with torch.no_grad():
                     expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
+                by_name = dict(zip(names, expected))
                 for name, g, e in zip(names, got, expected):
                     compared = _compare(name, g, e, stage_tolerance)
+                    if name == "anchor_labels" and not compared.ok and g.shape == e.shape:
+                        compared = _compare_labels(g, e, by_name["cls_probs"], model.num_classes, stage_tolerance)
                     compared.stage = stage_of_output(name)
                     result.stages.append(compared)
             # The production file against SingleStageDetector.predict: the same boxes, matched one to one (near-equal

@@ -37,9 +37,16 @@ class TorchBackend:
         return boxes.numpy(), scores.numpy(), labels.numpy()
 
 
-def torch_pipeline(preset: str, checkpoint: str | Path | None = None, *, untrained: bool = False) -> Pipeline:
+def torch_pipeline(preset: str, checkpoint: str | Path | None = None, *, untrained: bool = False,
+                   openpcdet_config: str | Path | None = None) -> Pipeline:
     """The preset with its weights: ``checkpoint``, else the shipped default (as ``tadp export`` picks it), else
-    (or with ``untrained``) the fixed-seed initialisation."""
+    (or with ``untrained``) the fixed-seed initialisation. With ``openpcdet_config`` the model is that OpenPCDet
+    config's instead of the preset's, with ``checkpoint`` (its ``.pth``) or the fixed-seed initialisation."""
+    if openpcdet_config is not None:
+        from .openpcdet import build_model_from_openpcdet
+
+        return Pipeline(TorchBackend(build_model_from_openpcdet(openpcdet_config, checkpoint),
+                                     describe_weights(checkpoint)))
     if checkpoint is None and not untrained:
         checkpoint = default_checkpoint(preset)
     model = build_model(preset, checkpoint)

@@ -7,13 +7,14 @@ from pathlib import Path
 import torch
 
 from .anchors import anchors_per_location, generate_anchors
-from .config import DetectorConfig, SecondNeckConfig, TADHConfig, preset
+from .config import DetectorConfig, PillarVFEConfig, SecondNeckConfig, TADHConfig, preset
 from .detector import SingleStageDetector
 from .heads import TADH, AnchorHeadSingle
+from .pillars import PillarVFE, PointPillarScatter
 from .second_neck import BaseBEVBackbone
 from .sparse_backbone import VoxelBackBone8x
 from .tadp_neck import TADPNeck
-from .voxelizer import Voxelizer
+from .voxelizer import PillarVoxelizer, Voxelizer
 
 __all__ = ["build_model", "load_checkpoint", "CheckpointError", "default_checkpoint", "describe_weights",
            "CHECKPOINTS_DIR"]
@@ -35,13 +36,23 @@ def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = No
         config = preset(config)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        voxelizer = Voxelizer(config.voxel)
-        backbone_3d = VoxelBackBone8x(config.backbone, 4, config.voxel.grid_size)
+        vfe = map_to_bev = None
+        if isinstance(config.backbone, PillarVFEConfig):
+            pillars = config.backbone
+            voxelizer = PillarVoxelizer(config.voxel, config.point_features, pillars.use_absolute_xyz,
+                                        pillars.with_distance)
+            vfe = PillarVFE(pillars, voxelizer.out_features)
+            map_to_bev = PointPillarScatter(vfe.out_channels)
+            backbone_3d, bev_channels = None, vfe.out_channels
+        else:
+            voxelizer = Voxelizer(config.voxel, config.point_features)
+            backbone_3d = VoxelBackBone8x(config.backbone, config.point_features, config.voxel.grid_size)
+            bev_channels = backbone_3d.bev_channels
         if isinstance(config.neck, SecondNeckConfig):
-            neck = BaseBEVBackbone(config.neck, backbone_3d.bev_channels)
+            neck = BaseBEVBackbone(config.neck, bev_channels)
             geometric_channels = None
         else:
-            neck = TADPNeck(config.neck, backbone_3d.bev_channels)
+            neck = TADPNeck(config.neck, bev_channels)
             geometric_channels = neck.geometric_channels
         num_anchors = anchors_per_location(config.anchors)
         num_classes = len(config.class_names)
@@ -51,7 +62,8 @@ def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = No
         else:
             head = AnchorHeadSingle(neck.out_channels, num_anchors, num_classes, bins)
         anchors = generate_anchors(config.anchors, config.voxel.point_range, config.bev_shape)
-        model = SingleStageDetector(config, voxelizer, backbone_3d, neck, head, anchors)
+        model = SingleStageDetector(config, voxelizer, backbone_3d, neck, head, anchors, vfe=vfe,
+                                    map_to_bev=map_to_bev)
     if checkpoint is not None:
         load_checkpoint(model, checkpoint)
     return model.eval()

@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 __all__ = [
-    "VoxelConfig", "SparseBackboneConfig", "SecondNeckConfig", "TFRANeckConfig", "AnchorHeadConfig",
+    "VoxelConfig", "SparseBackboneConfig", "PillarVFEConfig", "SecondNeckConfig", "TFRANeckConfig", "AnchorHeadConfig",
     "TADHConfig", "AnchorConfig", "PostProcessConfig", "DetectorConfig", "PRESETS", "preset",
 ]
 
@@ -39,6 +39,19 @@ class SparseBackboneConfig:
 
     channels: tuple[int, int, int, int] = (16, 32, 64, 64)
     out_channels: int = 128
+
+
+@dataclass(frozen=True)
+class PillarVFEConfig:
+    """PointPillars' pillar feature net (OpenPCDet ``PillarVFE``) in place of a sparse 3-D backbone: each pillar's
+    points decorated with their offsets from the pillar's mean and centre (and, with ``use_absolute_xyz``, their
+    own coordinates; with ``with_distance``, their range), then linear -> BatchNorm -> ReLU layers and a max over
+    the pillar's point slots. The BEV map is the pillars scattered to the grid (``PointPillarScatter``)."""
+
+    num_filters: tuple[int, ...] = (64,)
+    use_norm: bool = True
+    with_distance: bool = False
+    use_absolute_xyz: bool = True
 
 
 @dataclass(frozen=True)
@@ -110,13 +123,23 @@ class PostProcessConfig:
 
 @dataclass(frozen=True)
 class DetectorConfig:
+    """A whole detector. ``point_columns``: the columns of an input point, x, y, z first (KITTI: x, y, z,
+    reflectance; OpenPCDet's nuScenes configs add a timestamp, its Waymo configs an elongation); ``feature_map_stride``: the head's map against the voxel grid (8 for
+    SECOND-style backbones, 2 for PointPillars), as OpenPCDet's ``feature_map_stride``."""
+
     name: str
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
-    backbone: SparseBackboneConfig = field(default_factory=SparseBackboneConfig)
+    backbone: SparseBackboneConfig | PillarVFEConfig = field(default_factory=SparseBackboneConfig)
     neck: SecondNeckConfig | TFRANeckConfig = field(default_factory=TFRANeckConfig)
     head: AnchorHeadConfig | TADHConfig = field(default_factory=TADHConfig)
     anchors: tuple[AnchorConfig, ...] = (AnchorConfig(),)
     post: PostProcessConfig = field(default_factory=PostProcessConfig)
+    point_columns: tuple[str, ...] = ("x", "y", "z", "reflectance")
+    feature_map_stride: int = 8
+
+    @property
+    def point_features(self) -> int:
+        return len(self.point_columns)
 
     @property
     def class_names(self) -> tuple[str, ...]:
@@ -124,12 +147,14 @@ class DetectorConfig:
 
     @property
     def bev_shape(self) -> tuple[int, int]:
-        """(H, W) of the BEV map: the grid's (y, x) divided by the backbone's stride 8."""
+        """(H, W) of the head's maps (and of the anchor grid): the grid's (y, x) divided by
+        ``feature_map_stride``."""
         gx, gy, _ = self.voxel.grid_size
-        return gy // 8, gx // 8
+        return gy // self.feature_map_stride, gx // self.feature_map_stride
 
     def to_dict(self) -> dict:
         data = asdict(self)
+        data["backbone"]["kind"] = type(self.backbone).__name__
         data["neck"]["kind"] = type(self.neck).__name__
         data["head"]["kind"] = type(self.head).__name__
         return data
@@ -140,17 +165,21 @@ class DetectorConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "DetectorConfig":
         data = dict(data)
-        neck, head = dict(data["neck"]), dict(data["head"])
+        backbone, neck, head = dict(data["backbone"]), dict(data["neck"]), dict(data["head"])
+        backbone_type = {"SparseBackboneConfig": SparseBackboneConfig, "PillarVFEConfig": PillarVFEConfig}[
+            backbone.pop("kind", "SparseBackboneConfig")]
         neck_type = {"SecondNeckConfig": SecondNeckConfig, "TFRANeckConfig": TFRANeckConfig}[neck.pop("kind")]
         head_type = {"AnchorHeadConfig": AnchorHeadConfig, "TADHConfig": TADHConfig}[head.pop("kind")]
         return cls(
             name=data["name"],
             voxel=VoxelConfig(**_tuples(data["voxel"])),
-            backbone=SparseBackboneConfig(**_tuples(data["backbone"])),
+            backbone=backbone_type(**_tuples(backbone)),
             neck=neck_type(**_tuples(neck)),
             head=head_type(**_tuples(head)),
             anchors=tuple(AnchorConfig(**_tuples(a)) for a in data["anchors"]),
             post=PostProcessConfig(**data["post"]),
+            point_columns=tuple(data.get("point_columns", ("x", "y", "z", "reflectance"))),
+            feature_map_stride=int(data.get("feature_map_stride", 8)),
         )
 
 

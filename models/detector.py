@@ -41,13 +41,20 @@ class SingleStageDetector(nn.Module):
     :meth:`decode`.
     """
 
-    def __init__(self, config: DetectorConfig, voxelizer: Voxelizer, backbone_3d: VoxelBackBone8x,
-                 backbone_2d: nn.Module, dense_head: nn.Module, anchors: torch.Tensor):
+    def __init__(self, config: DetectorConfig, voxelizer: Voxelizer, backbone_3d: VoxelBackBone8x | None,
+                 backbone_2d: nn.Module, dense_head: nn.Module, anchors: torch.Tensor, *,
+                 vfe: nn.Module | None = None, map_to_bev: nn.Module | None = None):
+        """``vfe`` turns the voxelizer's per-voxel features into the sites' features (PointPillars' pillar net;
+        None: the voxelizer's means are the features, as OpenPCDet's ``MeanVFE``). ``backbone_3d`` None: no sparse
+        convolutions, the sites go straight to ``map_to_bev`` (default :class:`HeightCompression`)."""
         super().__init__()
         self.config = config
         self.voxelizer = voxelizer
+        self.vfe = vfe
         self.backbone_3d = backbone_3d
-        self.map_to_bev = HeightCompression()
+        self.map_to_bev = map_to_bev if map_to_bev is not None else HeightCompression()
+        gx, gy, gz = config.voxel.grid_size
+        self.sparse_shape = backbone_3d.sparse_shape if backbone_3d is not None else [gz, gy, gx]
         self.backbone_2d = backbone_2d
         self.dense_head = dense_head
         self.register_buffer("anchors", anchors, persistent=False)  # [H * W * A, 7]
@@ -57,13 +64,18 @@ class SingleStageDetector(nn.Module):
         return len(self.config.class_names)
 
     def voxelize(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """points (Tensor[N, 4]) -> features (Tensor[V, 4]), coords (Tensor[V, 3] int32, (z, y, x))."""
+        """points (Tensor[N, C]) -> features (Tensor[V, C], or [V, P, F] of a pillar voxelizer),
+        coords (Tensor[V, 3] int32, (z, y, x))."""
         return self.voxelizer(points)
 
     def bev_map(self, features: torch.Tensor, indices: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """Voxel features ``[V, 4]`` at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``."""
-        x = spconv.SparseConvTensor(features, indices, self.backbone_3d.sparse_shape, batch_size)
-        return self.map_to_bev(self.backbone_3d(x))
+        """Voxel features at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``."""
+        if self.vfe is not None:
+            features = self.vfe(features)
+        x = spconv.SparseConvTensor(features, indices, self.sparse_shape, batch_size)
+        if self.backbone_3d is not None:
+            x = self.backbone_3d(x)
+        return self.map_to_bev(x)
 
     def neck(self, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """BEV map -> (features for the head, geometric-branch features or None)."""
@@ -147,7 +159,7 @@ class SingleStageDetector(nn.Module):
         return RawDetections(boxes, top_scores.index_select(0, keep), labels.index_select(0, top))
 
     def predict(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """points (Tensor[N, 4]: x, y, z, reflectance) -> boxes [M, 7], scores [M], labels [M].
+        """points (Tensor[N, C]: x, y, z, reflectance (, timestamp)) -> boxes [M, 7], scores [M], labels [M].
 
         Decoded boxes before NMS, after the score threshold and top-K: exactly the ONNX graph's contract."""
         detections = self.decode(self.maps_for_points(points))

@@ -37,8 +37,9 @@ def _count(fn, repeat: int = 3):
     return out, counter.get_total_flops(), sorted(times)[len(times) // 2]
 
 
-def _params(module) -> int:
-    return sum(p.numel() for p in module.parameters())
+def _params(model, names: tuple[str, ...]) -> int:
+    modules = [getattr(model, name, None) for name in names]
+    return sum(p.numel() for m in modules if m is not None for p in m.parameters())
 
 
 @torch.no_grad()
@@ -58,7 +59,7 @@ def stage_costs(model: SingleStageDetector, points: torch.Tensor) -> list[StageC
     measured = {"voxelize": (f_vox, t_vox), "sparse backbone": (f_bb, t_bb), "neck": (f_neck, t_neck),
                 "head": (f_head, t_head), "decode": (f_dec, t_dec)}
     # Eager PyTorch builds the index maps inside the sparse backbone's modules: they are timed with it.
-    return [StageCost(stage.name, _params(getattr(model, stage.module)) if stage.module else 0, *measured[stage.name])
+    return [StageCost(stage.name, _params(model, stage.modules), *measured[stage.name])
             for stage in STAGES if stage.name in measured]
 
 
@@ -79,6 +80,8 @@ def sparse_pair_flops(model: SingleStageDetector, points: torch.Tensor) -> int:
             return
         total += 2 * int((neighbors < x.features.shape[0]).sum()) * module.in_channels * module.out_channels
 
+    if model.backbone_3d is None:  # PointPillars: no sparse convolutions
+        return 0
     handles = [m.register_forward_hook(hook) for m in model.backbone_3d.modules() if isinstance(m, _SparseConv3d)]
     try:
         features, coords = model.voxelize(points)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import torch
 from torch import nn
 
-__all__ = ["conv_bn", "conv_bn_relu", "deconv_bn_relu"]
+__all__ = ["conv_bn", "conv_bn_relu", "deconv_bn_relu", "batch_norm_rows"]
 
 
 def _bn(channels: int) -> nn.BatchNorm2d:
@@ -25,3 +26,17 @@ def deconv_bn_relu(in_channels: int, out_channels: int, stride: int) -> nn.Seque
     """Transposed conv with kernel = stride: upsamples by ``stride`` exactly."""
     return nn.Sequential(nn.ConvTranspose2d(in_channels, out_channels, stride, stride, bias=False),
                          _bn(out_channels), nn.ReLU())
+
+
+def batch_norm_rows(module: nn.BatchNorm1d, rows: torch.Tensor) -> torch.Tensor:
+    """``module(rows)`` for rows ``[N, C]`` whose count depends on the data (voxels, pillar slots). In eval mode
+    it is written as its affine form: the same arithmetic, without the empty-batch check that cannot be traced."""
+    if not module.training and module.track_running_stats:
+        scale = torch.rsqrt(module.running_var + module.eps)
+        if module.weight is not None:
+            scale = scale * module.weight
+        shift = -module.running_mean * scale
+        if module.bias is not None:
+            shift = shift + module.bias
+        return rows * scale + shift
+    return module(rows)

@@ -8,7 +8,9 @@ from torch import nn
 
 from .config import VoxelConfig
 
-__all__ = ["Voxelizer", "cell_thresholds"]
+__all__ = ["Voxelizer", "PillarVoxelizer", "cell_thresholds"]
+
+MAX_POINT_FEATURES = 16
 
 
 def _float32_order(values: np.ndarray) -> np.ndarray:
@@ -59,17 +61,23 @@ class Voxelizer(nn.Module):
     dropped. The result is deterministic and needs no sort: the first point of each voxel comes from a
     scatter-min, and the k-th from k rounds of it over the points not yet taken.
 
+    Every point column is averaged (OpenPCDet's ``MeanVFE``); a point with a non-finite value in any column is
+    dropped.
+
     Args:
-        points (Tensor[N, 4]): x, y, z, reflectance.
+        points (Tensor[N, C]): x, y, z, reflectance (C = ``num_features``: 4, or 5 with a timestamp).
 
     Returns:
-        features (Tensor[V, 4]): mean of each voxel's kept points.
+        features (Tensor[V, C]): mean of each voxel's kept points.
         coords (Tensor[V, 3], int32): voxel cell ``(z, y, x)``.
     """
 
-    def __init__(self, config: VoxelConfig):
+    def __init__(self, config: VoxelConfig, num_features: int = 4):
         super().__init__()
+        if not 4 <= num_features <= MAX_POINT_FEATURES:
+            raise ValueError(f"num_features must be 4 to {MAX_POINT_FEATURES}, got {num_features}")
         self.config = config
+        self.num_features = num_features
         self.register_buffer("low", torch.tensor(config.point_range[:3], dtype=torch.float32), persistent=False)
         self.register_buffer("high", torch.tensor(config.point_range[3:], dtype=torch.float32), persistent=False)
         self.register_buffer("size", torch.tensor(config.voxel_size, dtype=torch.float32), persistent=False)
@@ -98,14 +106,29 @@ class Voxelizer(nn.Module):
             axes.append(torch.clamp(c, 0, count - 1))
         return torch.stack(axes, dim=1)
 
-    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if points.ndim != 2 or points.shape[1] < 4:
-            raise ValueError(f"points must be [N, 4] (x, y, z, reflectance), got {tuple(points.shape)}")
-        points = points[:, :4]
+    def _check(self, points: torch.Tensor) -> torch.Tensor:
+        c = self.num_features
+        if points.ndim != 2 or points.shape[1] < c:
+            raise ValueError(f"points must be [N, {c}] (x, y, z, reflectance{', ...' if c > 4 else ''}), "
+                             f"got {tuple(points.shape)}")
+        return points[:, :c]
+
+    def _gather_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The points each voxel keeps, as spconv's generator keeps them.
+
+        Returns:
+            padded (Tensor[N' + 1, C]): the in-range points followed by one zero row.
+            picks (Tensor[P, V + 1], int64): row of ``padded`` of the k-th kept point of each voxel (``N'``, the
+                zero row, past a voxel's count; column ``V`` collects the points of voxels past the cap).
+            coords (Tensor[V, 3], int32): voxel cell ``(z, y, x)``.
+        """
+        points = self._check(points)
         xyz = points[:, :3]
         # Per axis on [N] columns (not .all() over [N, 3], which exports as a Cast and a ReduceMin).
         # NaN compares false: dropped here.
         inside = torch.isfinite(points[:, 3])
+        for column in range(4, points.shape[1]):
+            inside = inside & torch.isfinite(points[:, column])
         for axis in range(3):
             inside = inside & (xyz[:, axis] >= self.low[axis]) & (xyz[:, axis] < self.high[axis])
         points = points.index_select(0, torch.nonzero(inside).squeeze(1))
@@ -135,17 +158,78 @@ class Voxelizer(nn.Module):
                                                 torch.arange(num_voxels, device=points.device))
         voxel_of_point = voxel_of_slot.index_select(0, slot)
 
-        padded = torch.cat([points, points.new_zeros(1, 4)], dim=0)
-        sums = points.new_zeros(num_voxels + 1, 4)
-        counts = points.new_zeros(num_voxels + 1)
+        padded = torch.cat([points, points.new_zeros(1, points.shape[1])], dim=0)
+        picks = []
         taken = torch.zeros(num_points, dtype=torch.bool, device=points.device)
         for _ in range(self.config.max_points_per_voxel):
             candidate = torch.where(taken, num_points, order)
             pick = torch.full((num_voxels + 1,), num_points, dtype=torch.long, device=points.device)
             pick = pick.scatter_reduce(0, voxel_of_point, candidate, reduce="amin")
-            sums = sums + padded.index_select(0, pick)
-            counts = counts + (pick < num_points).to(points.dtype)
+            picks.append(pick)
             taken = taken | (pick.index_select(0, voxel_of_point) == order)
-        features = sums[:num_voxels] / torch.clamp(counts[:num_voxels], min=1.0)[:, None]
         coords = cell.index_select(0, first_points).flip(1).int()
+        return padded, torch.stack(picks), coords
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        padded, picks, coords = self._gather_points(points)
+        num_points, num_voxels = padded.shape[0] - 1, coords.shape[0]
+        sums = padded.new_zeros(num_voxels + 1, padded.shape[1])
+        counts = padded.new_zeros(num_voxels + 1)
+        for pick in picks:
+            sums = sums + padded.index_select(0, pick)
+            counts = counts + (pick < num_points).to(padded.dtype)
+        features = sums[:num_voxels] / torch.clamp(counts[:num_voxels], min=1.0)[:, None]
+        return features, coords
+
+
+class PillarVoxelizer(Voxelizer):
+    """PointPillars' input: each pillar's kept points, decorated as OpenPCDet's ``PillarVFE`` decorates them.
+
+    The points are those :class:`Voxelizer` keeps (its first ``max_points_per_voxel`` in input order, voxels in
+    order of first appearance, the same cap), laid out in ``max_points_per_voxel`` slots. Each point gets its
+    offset from the mean of its pillar's points (``f_cluster``) and from the pillar's centre (``f_center``);
+    slots past the pillar's count are zero in every column, as OpenPCDet's padding mask leaves them.
+
+    Args:
+        points (Tensor[N, C]): x, y, z, reflectance (and a timestamp where C = 5).
+
+    Returns:
+        features (Tensor[V, P, F]): per slot ``[x, y, z, r(, t)]`` (without ``use_absolute_xyz``: only the
+            columns after z), then ``f_cluster`` (3), then ``f_center`` (3), then the range if ``with_distance``.
+        coords (Tensor[V, 3], int32): pillar cell ``(z, y, x)``; z is 0 (one cell in height).
+    """
+
+    def __init__(self, config: VoxelConfig, num_features: int = 4, use_absolute_xyz: bool = True,
+                 with_distance: bool = False):
+        super().__init__(config, num_features)
+        if config.grid_size[2] != 1:
+            raise ValueError(f"pillars are one cell high: voxel z size must span the range, grid {config.grid_size}")
+        self.use_absolute_xyz = use_absolute_xyz
+        self.with_distance = with_distance
+        # OpenPCDet's offsets, python floats as there (x_offset = voxel_x / 2 + x_min), applied in float32.
+        self.voxel_sizes = tuple(float(v) for v in config.voxel_size)
+        self.offsets = tuple(float(config.voxel_size[i]) / 2 + float(config.point_range[i]) for i in range(3))
+
+    @property
+    def out_features(self) -> int:
+        own = self.num_features if self.use_absolute_xyz else self.num_features - 3
+        return own + 6 + int(self.with_distance)
+
+    def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        padded, picks, coords = self._gather_points(points)
+        num_points, num_voxels = padded.shape[0] - 1, coords.shape[0]
+        picks = picks[:, :num_voxels]  # [P, V]
+        slots = padded.index_select(0, picks.reshape(-1)).reshape(picks.shape[0], num_voxels, padded.shape[1])
+        slots = slots.permute(1, 0, 2)  # [V, P, C]; empty slots read the zero row
+        real = (picks < num_points).t()  # [V, P]
+        counts = real.sum(dim=1).to(padded.dtype)
+        xyz = slots[:, :, :3]
+        mean = xyz.sum(dim=1, keepdim=True) / counts.view(-1, 1, 1)
+        centres = [coords[:, 2 - axis].to(padded.dtype)[:, None] * self.voxel_sizes[axis] + self.offsets[axis]
+                   for axis in range(3)]  # coords are (z, y, x)
+        f_center = torch.stack([xyz[:, :, axis] - centres[axis] for axis in range(3)], dim=2)
+        parts = [slots if self.use_absolute_xyz else slots[:, :, 3:], xyz - mean, f_center]
+        if self.with_distance:
+            parts.append(torch.linalg.vector_norm(xyz, dim=2, keepdim=True))
+        features = torch.cat(parts, dim=2) * real[:, :, None].to(padded.dtype)
         return features, coords

@@ -72,18 +72,17 @@ def _info(args: argparse.Namespace) -> int:
     import torch
 
     from tadp.core.cloud_formats import read_cloud
-    from tadp.models import build_model
     from tadp.models.info import sparse_pair_flops, stage_costs
 
     frame = args.frame or _default_frame()
     if frame is None:
         raise SystemExit("tadp info: give --frame FILE.bin (or set TADP_KITTI_DIR to the KITTI folder)")
     torch.set_num_threads(args.threads)
-    model = build_model(args.preset, args.checkpoint)
+    model, name = _model_from_args(args, default_weights=False)
     points = torch.from_numpy(read_cloud(frame))
     costs = stage_costs(model, points)
     total_params = sum(c.parameters for c in costs)
-    print(f"{args.preset}: {total_params:,} parameters; frame {frame} ({len(points)} points), "
+    print(f"{name}: {total_params:,} parameters; frame {frame} ({len(points)} points), "
           f"{args.threads} threads")
     print("| stage | parameters | GFLOP | ms (torch eager) |")
     print("|---|---|---|---|")
@@ -115,6 +114,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 DEFAULT_PRESET = "tadp_lite_kitti_car"
+OPENPCDET_HELP = ("an OpenPCDet model config (e.g. cfgs/kitti_models/second.yaml; _BASE_CONFIG_ found beside it or "
+                  "above) instead of --preset; --checkpoint is then its .pth (model_state loaded strictly)")
 DEFAULT_ONNX = f"artifacts/{DEFAULT_PRESET}.onnx"
 
 
@@ -123,6 +124,31 @@ def _default_checkpoint(preset: str) -> str | None:
 
     path = default_checkpoint(preset)
     return str(path) if path is not None else None
+
+
+def _model_from_args(args: argparse.Namespace, default_weights: bool = True):
+    """The model ``--preset`` or ``--openpcdet-config`` names, with ``--checkpoint`` (a preset falls back to its
+    shipped checkpoint when ``default_weights``; ``none``: the fixed-seed initialisation). Returns
+    ``(model, name)``; an unusable config or checkpoint ends the command with its reason."""
+    from tadp.models.build import CheckpointError, build_model
+
+    checkpoint = args.checkpoint if args.checkpoint != "none" else None
+    config_path = getattr(args, "openpcdet_config", None)
+    try:
+        if config_path is not None:
+            from pathlib import Path
+
+            from tadp.models.openpcdet import OpenPCDetConfigError, build_model_from_openpcdet
+
+            try:
+                return build_model_from_openpcdet(config_path, checkpoint), Path(config_path).stem
+            except OpenPCDetConfigError as error:
+                raise SystemExit(f"tadp {args.command}: {error}") from None
+        if args.checkpoint is None and default_weights:
+            checkpoint = _default_checkpoint(args.preset)
+        return build_model(args.preset, checkpoint), args.preset
+    except CheckpointError as error:
+        raise SystemExit(f"tadp {args.command}: {error}") from None
 
 
 def _kitti_frames() -> list[str]:
@@ -138,23 +164,29 @@ def _kitti_frames() -> list[str]:
 def _export(args: argparse.Namespace) -> int:
     from tadp.core.kitti import fov_mask
     from tadp.export.onnx_export import export_onnx
-    from tadp.models import build_model
     from tadp.models.training.synth import KITTI_CALIBRATION, generate_frame
 
-    checkpoint = args.checkpoint if args.checkpoint != "none" else None
-    if args.checkpoint is None:
-        checkpoint = _default_checkpoint(args.preset)
+    config_path = getattr(args, "openpcdet_config", None)
+    if config_path is None and args.checkpoint is None:
+        args.checkpoint = _default_checkpoint(args.preset) or "none"
+    checkpoint = args.checkpoint if args.checkpoint not in (None, "none") else None
+    model, name = _model_from_args(args)
     if checkpoint is None:
-        print(f"note: no checkpoint for {args.preset}: exporting a fixed-seed initialisation (NOT TRAINED); "
+        print(f"note: no checkpoint for {name}: exporting a fixed-seed initialisation (NOT TRAINED); "
               f"the file's metadata says so")
-    model = build_model(args.preset, checkpoint)
     # The trace input only has to exercise the graph; its size is a dynamic axis. A synthetic frame keeps
     # `make export` independent of the KITTI data.
     points, _ = generate_frame(0)
     points = points[fov_mask(points, KITTI_CALIBRATION)]
+    points = _with_columns(points, model.config.point_features)
+    source = {}
+    if config_path is not None:
+        from tadp.models.openpcdet import openpcdet_source
+
+        source = openpcdet_source(config_path)
     if getattr(args, "precision", "fp32") == "fp32":
-        out = args.out or f"artifacts/{args.preset}.onnx"
-        report = export_onnx(model, out, points, checkpoint=checkpoint)
+        out = args.out or f"artifacts/{name}.onnx"
+        report = export_onnx(model, out, points, checkpoint=checkpoint, source=source)
         print(report.summary())
         print(f"weights: {report.metadata['tadp.weights']}")
         _operating_threshold(out, getattr(args, "choose_threshold_on", None),
@@ -165,16 +197,26 @@ def _export(args: argparse.Namespace) -> int:
 
     from tadp.export.quantize import calibration_clouds, calibration_record, quantize_int8
 
-    out = args.out or f"artifacts/{args.preset}.int8.onnx"
+    out = args.out or f"artifacts/{name}.int8.onnx"
     with tempfile.TemporaryDirectory() as scratch:
         fp32 = Path(scratch) / "fp32.onnx"
-        print(export_onnx(model, fp32, points, checkpoint=checkpoint).summary())
+        print(export_onnx(model, fp32, points, checkpoint=checkpoint, source=source).summary())
         clouds = calibration_clouds(args.calibration_frames)
         report = quantize_int8(fp32, out, clouds, method=args.calibration_method,
                                calibration=calibration_record(len(clouds)), scope=args.int8_scope)
     print(report.summary())
     _operating_threshold(out, args.choose_threshold_on)
     return 0
+
+
+def _with_columns(points, columns: int):
+    """A generated (x, y, z, reflectance) scan with the model's column count: extra columns are zero (a single
+    sweep's time offset)."""
+    import numpy as np
+
+    if columns == points.shape[1]:
+        return points
+    return np.concatenate([points, np.zeros((len(points), columns - points.shape[1]), np.float32)], axis=1)
 
 
 def _operating_threshold(path: str, split: str | None, checkpoint=None) -> None:
@@ -209,9 +251,20 @@ def _parity(args: argparse.Namespace) -> int:
     clouds = {Path(f).stem: read_cloud(f) for f in frames}
     if not args.no_robustness:
         clouds |= robustness_clouds(next(iter(clouds.values())), np.random.default_rng(0))
+    meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
+    if args.openpcdet_config is not None:
+        from tadp.models.openpcdet import (OpenPCDetConfigError, detector_config_from_openpcdet,
+                                           read_openpcdet_yaml)
+
+        try:
+            config = detector_config_from_openpcdet(read_openpcdet_yaml(args.openpcdet_config), meta.preset)
+        except OpenPCDetConfigError as error:
+            raise SystemExit(f"tadp parity: {error}") from None
+        if config.to_dict() != meta.config:
+            raise SystemExit(f"tadp parity: {args.onnx} was not exported from {args.openpcdet_config} (the model "
+                             f"configs differ)")
     checkpoint = args.checkpoint
     if checkpoint is None:
-        meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
         checkpoint = _default_checkpoint(meta.preset) if meta.checkpoint_sha256 else None
     report = run_parity(args.onnx, clouds, checkpoint=checkpoint, tolerance=args.tolerance, threads=args.threads,
                         runtime=args.runtime, precision=args.precision)
@@ -400,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = commands.add_parser("info", help="parameters and FLOPs per stage of a preset, on a real frame")
     info.add_argument("--preset", default="tadp_kitti_car")
+    info.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml", help=OPENPCDET_HELP)
     info.add_argument("--checkpoint", default=None, help=".safetensors or OpenPCDet .pth (weights only)")
     info.add_argument("--frame", default=None, help="KITTI .bin (default: 000008 under $TADP_KITTI_DIR)")
     info.add_argument("--threads", type=int, default=2)
@@ -407,10 +461,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     export = commands.add_parser("export", help="write the standard-operator ONNX file of a preset")
     export.add_argument("--preset", default=DEFAULT_PRESET)
+    export.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml", help=OPENPCDET_HELP)
     export.add_argument("--checkpoint", default=None,
-                        help="weights (default: checkpoints/<preset>.safetensors if present; 'none' for the "
-                             "fixed-seed initialisation)")
-    export.add_argument("--out", default=None, help="default: artifacts/<preset>.onnx (.int8.onnx for int8)")
+                        help="weights: .safetensors or OpenPCDet .pth (default: checkpoints/<preset>.safetensors "
+                             "if present; 'none' for the fixed-seed initialisation)")
+    export.add_argument("--out", default=None,
+                        help="default: artifacts/<preset or config name>.onnx (.int8.onnx for int8)")
     export.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
                         help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
                              "generated scans; the integer plumbing stays exact")
@@ -430,6 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     parity = commands.add_parser("parity", help="prove the ONNX file computes what the PyTorch model computes")
     parity.add_argument("--onnx", default=DEFAULT_ONNX)
     parity.add_argument("--checkpoint", default=None, help="the checkpoint the file was exported from")
+    parity.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml",
+                        help="check that the file was exported from this OpenPCDet config")
     parity.add_argument("--frames", nargs="*", default=None, help="KITTI .bin files (default: $TADP_KITTI_DIR)")
     parity.add_argument("--no-robustness", action="store_true", help="skip the empty / NaN / over-cap clouds")
     parity.add_argument("--tolerance", type=float, default=None,
@@ -449,6 +507,8 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--precision", choices=("f32", "bf16"), default="f32",
                         help="onnx backend: floating-point arithmetic; bf16 (AMX) with --runtime openvino")
     detect.add_argument("--preset", default=DEFAULT_PRESET, help="torch backend: the preset")
+    detect.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml",
+                        help="torch backend: an OpenPCDet model config instead of a preset")
     detect.add_argument("--checkpoint", default=None,
                         help="torch backend: weights (default: checkpoints/<preset>.safetensors, as tadp export)")
     detect.add_argument("--threads", type=int, default=None)

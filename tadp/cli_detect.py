@@ -22,6 +22,16 @@ def _pipeline(args):
             import torch
 
             torch.set_num_threads(args.threads)
+        config = getattr(args, "openpcdet_config", None)
+        if config is not None:
+            from tadp.models.build import CheckpointError
+            from tadp.models.openpcdet import OpenPCDetConfigError
+
+            try:
+                return (torch_pipeline(args.preset, args.checkpoint, openpcdet_config=config),
+                        f"torch:{Path(config).name}")
+            except (OpenPCDetConfigError, CheckpointError) as error:
+                raise SystemExit(f"tadp detect: {error}") from None
         return torch_pipeline(args.preset, args.checkpoint), f"torch:{args.preset}"
     from tadp.runtime.detector import Detector
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from tadp.models import CheckpointError, build_model, preset
+from openpcdet_layouts import second_state_dict
 from support import FRAMES, load_frame
 
 PRESET_NAMES = ["tiny", "second_kitti_car", "second_tadh_kitti_car", "tadp_kitti_car"]
@@ -107,50 +108,8 @@ def test_every_parameter_gets_a_gradient(kitti_dir):
     assert not missing, f"no gradient for {missing}"
 
 
-def openpcdet_second_car_state_dict() -> dict[str, torch.Tensor]:
-    """Keys and shapes of an OpenPCDet SECOND checkpoint (car-only head), written out from OpenPCDet's module
-    definitions (VoxelBackBone8x, BaseBEVBackbone [5, 5] / [128, 256] / up [256, 256], AnchorHeadSingle)."""
-    gen = torch.Generator().manual_seed(0)
-    state: dict[str, torch.Tensor] = {}
-
-    def bn(prefix, c):
-        state[prefix + ".weight"] = torch.rand(c, generator=gen) + 0.5
-        state[prefix + ".bias"] = torch.randn(c, generator=gen) * 0.1
-        state[prefix + ".running_mean"] = torch.randn(c, generator=gen) * 0.1
-        state[prefix + ".running_var"] = torch.rand(c, generator=gen) + 0.5
-        state[prefix + ".num_batches_tracked"] = torch.tensor(1000)
-
-    def w(key, *shape, scale=0.05):
-        state[key] = torch.randn(*shape, generator=gen) * scale
-
-    w("backbone_3d.conv_input.0.weight", 16, 3, 3, 3, 4)
-    bn("backbone_3d.conv_input.1", 16)
-    w("backbone_3d.conv1.0.0.weight", 16, 3, 3, 3, 16)
-    bn("backbone_3d.conv1.0.1", 16)
-    for stage, (cin, cout) in {2: (16, 32), 3: (32, 64), 4: (64, 64)}.items():
-        for i in range(3):
-            w(f"backbone_3d.conv{stage}.{i}.0.weight", cout, 3, 3, 3, cin if i == 0 else cout)
-            bn(f"backbone_3d.conv{stage}.{i}.1", cout)
-    w("backbone_3d.conv_out.0.weight", 128, 3, 1, 1, 64)
-    bn("backbone_3d.conv_out.1", 128)
-    for level, (cin, cout) in enumerate([(256, 128), (128, 256)]):
-        w(f"backbone_2d.blocks.{level}.1.weight", cout, cin, 3, 3, scale=0.02)
-        bn(f"backbone_2d.blocks.{level}.2", cout)
-        for k in range(5):
-            w(f"backbone_2d.blocks.{level}.{4 + 3 * k}.weight", cout, cout, 3, 3, scale=0.02)
-            bn(f"backbone_2d.blocks.{level}.{5 + 3 * k}", cout)
-    w("backbone_2d.deblocks.0.0.weight", 128, 256, 1, 1)
-    bn("backbone_2d.deblocks.0.1", 256)
-    w("backbone_2d.deblocks.1.0.weight", 256, 256, 2, 2)
-    bn("backbone_2d.deblocks.1.1", 256)
-    for name, out in (("conv_cls", 2), ("conv_box", 14), ("conv_dir_cls", 4)):
-        w(f"dense_head.{name}.weight", out, 512, 1, 1)
-        w(f"dense_head.{name}.bias", out)
-    return state
-
-
 def test_loads_openpcdet_second_checkpoint(tmp_path, kitti_dir):
-    state = openpcdet_second_car_state_dict()
+    state = second_state_dict(num_classes=1)  # OpenPCDet SECOND with a car-only head
     path = tmp_path / "second_car.pth"
     torch.save({"model_state": state, "epoch": 80, "global_step": None}, path)
     model = build_model("second_kitti_car", checkpoint=path)

@@ -7,6 +7,7 @@ import math
 import torch
 from torch import nn
 
+from ...layers import batch_norm_rows
 from .index_maps import (ConvGeometry, IndexMap, conv_index_map, inverse_index_map,
                          submanifold_index_map)
 from .tensor import SparseConvTensor
@@ -76,16 +77,9 @@ class SparseSequential(SparseModule):
 
 
 def _features_forward(module: nn.Module, features: torch.Tensor) -> torch.Tensor:
-    """Apply a dense module to sparse features. Eval-mode BatchNorm1d is written as its affine form: the same
-    arithmetic, without the empty-batch check that cannot be traced when the row count depends on the data."""
-    if isinstance(module, nn.BatchNorm1d) and not module.training and module.track_running_stats:
-        scale = torch.rsqrt(module.running_var + module.eps)
-        if module.weight is not None:
-            scale = scale * module.weight
-        shift = -module.running_mean * scale
-        if module.bias is not None:
-            shift = shift + module.bias
-        return features * scale + shift
+    """Apply a dense module to sparse features (BatchNorm1d in its traceable affine form)."""
+    if isinstance(module, nn.BatchNorm1d):
+        return batch_norm_rows(module, features)
     return module(features)
 
 
