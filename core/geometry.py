@@ -15,7 +15,7 @@ _EPS = 1e-9
 
 def _bev(boxes: np.ndarray) -> np.ndarray:
     boxes = np.asarray(boxes, dtype=np.float64)
-    if boxes.shape[-1] == 7:
+    if boxes.shape[-1] in (7, 9):  # 9: with the velocity
         return boxes[..., [0, 1, 3, 4, 6]]
     if boxes.shape[-1] != 5:
         raise ValueError(f"boxes must be [..., 7] (x, y, z, l, w, h, yaw) or [..., 5], got {boxes.shape}")

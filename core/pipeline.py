@@ -16,7 +16,7 @@ import numpy as np
 
 from .kitti import Calibration, labels_text
 from .labels import lidar_predictions_to_objects
-from .nms import rotated_nms
+from .nms import grouped_nms
 from .points import prepare_points
 
 __all__ = ["Box", "PostProcessing", "DetectionResult", "Backend", "Pipeline", "postprocess"]
@@ -37,9 +37,11 @@ class Box:
     score: float
     label: int
     name: str
+    vx: float | None = None  # velocity (m/s), where the model predicts it
+    vy: float | None = None
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return {k: v for k, v in asdict(self).items() if v is not None or k not in ("vx", "vy")}
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,9 @@ class PostProcessing:
     score_threshold: float
     nms_iou: float
     max_detections: int
+    # Labels suppressed together, each group on its own with its own max_detections (CenterPoint's per-head NMS);
+    # None: one class-agnostic NMS over every box.
+    groups: tuple[tuple[int, ...], ...] | None = None
     # The operating point a request gets when it names no threshold: chosen on a held-out split at export
     # (``tadp export --choose-threshold-on``) and recorded in the file; None: the graph's own threshold.
     operating_threshold: float | None = None
@@ -61,7 +66,8 @@ class DetectionResult:
     """The detections of one cloud after NMS, best first.
 
     Attributes:
-        array (ndarray[K, 7] float32): x, y, z, l, w, h, yaw (LiDAR frame, z at the centre).
+        array (ndarray[K, 7] float32): x, y, z, l, w, h, yaw (LiDAR frame, z at the centre); ``[K, 9]`` with the
+            velocity vx, vy (m/s) where the model predicts it.
         scores (ndarray[K] float32), labels (ndarray[K] int64): index into ``class_names``.
         num_points: points received; num_points_dropped: of those, dropped as non-finite.
     """
@@ -76,30 +82,32 @@ class DetectionResult:
 
     @property
     def boxes(self) -> list[Box]:
-        return [Box(*(float(v) for v in self.array[i]), float(self.scores[i]), int(self.labels[i]),
-                    self.class_names[int(self.labels[i])]) for i in range(len(self.array))]
+        return [Box(*(float(v) for v in self.array[i, :7]), float(self.scores[i]), int(self.labels[i]),
+                    self.class_names[int(self.labels[i])], *(float(v) for v in self.array[i, 7:9]))
+                for i in range(len(self.array))]
 
     def kitti_labels(self, calib: Calibration) -> str:
         """The detections as KITTI ``label_2`` lines in the camera frame of ``calib`` (boxes wholly outside
         image 2 are left out)."""
-        return labels_text(lidar_predictions_to_objects(self.array, self.scores, self.labels,
+        return labels_text(lidar_predictions_to_objects(self.array[:, :7], self.scores, self.labels,
                                                              self.class_names, calib))
 
 
 def postprocess(boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray, post: PostProcessing, *,
                 score_threshold: float | None = None, nms_iou: float | None = None,
                 max_detections: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Boxes ``[M, 7]`` before NMS -> the kept ``(boxes [K, 7], scores [K], labels [K])``, best first.
+    """Boxes ``[M, 7 | 9]`` before NMS -> the kept ``(boxes [K, 7 | 9], scores [K], labels [K])``, best first.
 
-    A box with a non-finite value is dropped first (it cannot be compared, nor sent as JSON)."""
+    A box with a non-finite value is dropped first (it cannot be compared, nor sent as JSON). With
+    ``post.groups`` each group of labels is suppressed on its own (and capped at ``max_detections``)."""
     keep = np.isfinite(boxes).all(axis=1) & np.isfinite(scores)
     if score_threshold is not None:
         keep &= scores >= score_threshold
     if not keep.all():
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
-    order = rotated_nms(boxes, scores, post.nms_iou if nms_iou is None else nms_iou,
-                        post.max_detections if max_detections is None else max_detections)
-    return boxes[order].reshape(-1, 7), scores[order], labels[order]
+    order = grouped_nms(boxes, scores, labels, post.nms_iou if nms_iou is None else nms_iou,
+                        post.max_detections if max_detections is None else max_detections, post.groups)
+    return boxes[order].reshape(-1, boxes.shape[1] if boxes.ndim == 2 else 7), scores[order], labels[order]
 
 
 class Backend(Protocol):
@@ -129,7 +137,7 @@ class Pipeline:
         points dropped and counted). ``score_threshold`` can only raise the graph's own threshold; without it,
         the file's operating threshold applies where it records one."""
         received = np.asarray(points)
-        cloud, dropped = prepare_points(received)
+        cloud, dropped = prepare_points(received, getattr(self.backend, "columns", 4))
         start = time.perf_counter()
         boxes, scores, labels = self.backend.raw(cloud)
         inference = time.perf_counter()

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from tadp.core.geometry import bev_iou
-from tadp.core.nms import rotated_nms
+from tadp.core.nms import grouped_nms
 from tadp.core.stages import STAGE_OUTPUTS, stage_of_output
 from tadp.models import SingleStageDetector, build_model
 from tadp.models.config import DetectorConfig
@@ -159,7 +159,7 @@ def robustness_clouds(frame: np.ndarray, rng: np.random.Generator) -> dict[str, 
     with_bad[2::7, 3] = -np.inf
     spread = inside.copy()
     spread[:, :2] += rng.uniform(-0.5, 0.5, (len(spread), 2)).astype(np.float32)
-    return {
+    clouds = {
         "empty": np.zeros((0, 4), np.float32),
         "one point": np.array([[10.0, 1.0, -1.0, 0.5]], np.float32),
         "all out of range": np.array([[-10.0, 0, 0, 0.1], [100, 0, 0, 0.2], [10, 50, 0, 0.3], [10, 0, 5, 0.4]],
@@ -169,6 +169,10 @@ def robustness_clouds(frame: np.ndarray, rng: np.random.Generator) -> dict[str, 
         "subsampled 2000": inside[rng.choice(len(inside), min(2000, len(inside)), replace=False)],
         "over the voxel cap": np.concatenate([frame, spread]),
     }
+    # Clouds with the frame's columns (a model that reads a timestamp after the intensity gets zeros there).
+    return {name: cloud if cloud.shape[1] == frame.shape[1] else
+            np.concatenate([cloud, np.zeros((len(cloud), frame.shape[1] - cloud.shape[1]), np.float32)], axis=1)
+            for name, cloud in clouds.items()}
 
 
 def model_for_onnx(meta: ModelMetadata, checkpoint: str | Path | None) -> SingleStageDetector:
@@ -313,8 +317,8 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
                 ref = [t.numpy() for t in model.predict(torch.from_numpy(points))]
             *_, matched, note = _match_boxes(*ref, *prod, gate=gate)
             result.stages.append(StageResult("boxes before NMS", matched, (len(ref[0]),), note=note))
-            keep_t = rotated_nms(ref[0], ref[1], meta.nms_iou, meta.max_detections)
-            keep_o = rotated_nms(prod[0], prod[1], meta.nms_iou, meta.max_detections)
+            keep_t = grouped_nms(ref[0], ref[1], ref[2], meta.nms_iou, meta.max_detections, meta.nms_groups)
+            keep_o = grouped_nms(prod[0], prod[1], prod[2], meta.nms_iou, meta.max_detections, meta.nms_groups)
             min_iou, score_diff, matched, note = _match_boxes(*(r[keep_t] for r in ref), *(p[keep_o] for p in prod),
                                                               gate=gate)
             result.boxes_torch, result.boxes_onnx = len(keep_t), len(keep_o)

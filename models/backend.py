@@ -29,11 +29,13 @@ class TorchBackend:
         self.weights = weights
         post = model.config.post
         self.post = PostProcessing(tuple(model.config.class_names), post.score_threshold, post.nms_iou,
-                                   post.max_detections)
+                                   post.max_detections, model.config.nms_groups)
+        self.columns = model.config.point_features
+        self.point_columns = model.config.point_columns
 
     @torch.no_grad()
     def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        boxes, scores, labels = self.model.predict(torch.from_numpy(as_points(points)))
+        boxes, scores, labels = self.model.predict(torch.from_numpy(as_points(points, self.columns)))
         return boxes.numpy(), scores.numpy(), labels.numpy()
 
 

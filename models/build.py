@@ -7,7 +7,8 @@ from pathlib import Path
 import torch
 
 from .anchors import anchors_per_location, generate_anchors
-from .config import DetectorConfig, PillarVFEConfig, SecondNeckConfig, TADHConfig, preset
+from .center_head import CenterHead
+from .config import CenterHeadConfig, DetectorConfig, PillarVFEConfig, SecondNeckConfig, TADHConfig, preset
 from .detector import SingleStageDetector
 from .heads import TADH, AnchorHeadSingle
 from .pillars import PillarVFE, PointPillarScatter
@@ -57,11 +58,15 @@ def build_model(config: str | DetectorConfig, checkpoint: str | Path | None = No
         num_anchors = anchors_per_location(config.anchors)
         num_classes = len(config.class_names)
         bins = config.post.num_dir_bins
-        if isinstance(config.head, TADHConfig):
-            head = TADH(config.head, neck.out_channels, num_anchors, num_classes, bins, geometric_channels)
+        if isinstance(config.head, CenterHeadConfig):
+            head = CenterHead(config.head, neck.out_channels)
+            anchors = torch.zeros(0, 7)
         else:
-            head = AnchorHeadSingle(neck.out_channels, num_anchors, num_classes, bins)
-        anchors = generate_anchors(config.anchors, config.voxel.point_range, config.bev_shape)
+            if isinstance(config.head, TADHConfig):
+                head = TADH(config.head, neck.out_channels, num_anchors, num_classes, bins, geometric_channels)
+            else:
+                head = AnchorHeadSingle(neck.out_channels, num_anchors, num_classes, bins)
+            anchors = generate_anchors(config.anchors, config.voxel.point_range, config.bev_shape)
         model = SingleStageDetector(config, voxelizer, backbone_3d, neck, head, anchors, vfe=vfe,
                                     map_to_bev=map_to_bev)
     if checkpoint is not None:

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 __all__ = [
     "VoxelConfig", "SparseBackboneConfig", "PillarVFEConfig", "SecondNeckConfig", "TFRANeckConfig", "AnchorHeadConfig",
-    "TADHConfig", "AnchorConfig", "PostProcessConfig", "DetectorConfig", "PRESETS", "preset",
+    "TADHConfig", "CenterHeadConfig", "AnchorConfig", "PostProcessConfig", "DetectorConfig", "PRESETS", "preset",
 ]
 
 
@@ -39,6 +39,7 @@ class SparseBackboneConfig:
 
     channels: tuple[int, int, int, int] = (16, 32, 64, 64)
     out_channels: int = 128
+    residual: bool = False  # VoxelResBackBone8x: two SparseBasicBlocks per stage instead of plain blocks
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,31 @@ class TADHConfig:
 
 
 @dataclass(frozen=True)
+class CenterHeadConfig:
+    """CenterPoint's head (OpenPCDet ``CenterHead``): one heatmap-and-regression head per class group.
+
+    ``head_dict``: the regression branches ``(name, out_channels, num_conv)`` in OpenPCDet's ``HEAD_DICT`` order;
+    ``head_order``: the order they are concatenated in (``center``, ``center_z``, ``dim``, ``rot``, and ``vel``
+    where the boxes carry a velocity). Decoding keeps the ``max_obj_per_sample`` best peaks per group whose score is
+    above the post-processing threshold and whose centre lies in ``post_center_limit_range``."""
+
+    class_names_each_head: tuple[tuple[str, ...], ...] = (("Car",),)
+    shared_conv_channel: int = 64
+    use_bias_before_norm: bool = True
+    num_hm_conv: int = 2
+    head_dict: tuple[tuple[str, int, int], ...] = (("center", 2, 2), ("center_z", 1, 2), ("dim", 3, 2),
+                                                   ("rot", 2, 2))
+    head_order: tuple[str, ...] = ("center", "center_z", "dim", "rot")
+    max_obj_per_sample: int = 500
+    post_center_limit_range: tuple[float, ...] = (-75.2, -75.2, -2.0, 75.2, 75.2, 4.0)
+
+    @property
+    def box_size(self) -> int:
+        """7 (x, y, z, l, w, h, yaw), or 9 with the velocity (vx, vy)."""
+        return 9 if "vel" in self.head_order else 7
+
+
+@dataclass(frozen=True)
 class AnchorConfig:
     """Anchors of one class. ``bottom_height`` is the anchor's bottom z, as OpenPCDet's
     ``anchor_bottom_heights``: the centre is ``bottom_height + size[2] / 2`` (-1.78 + 0.78 = -1.0 for cars)."""
@@ -131,7 +157,7 @@ class DetectorConfig:
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
     backbone: SparseBackboneConfig | PillarVFEConfig = field(default_factory=SparseBackboneConfig)
     neck: SecondNeckConfig | TFRANeckConfig = field(default_factory=TFRANeckConfig)
-    head: AnchorHeadConfig | TADHConfig = field(default_factory=TADHConfig)
+    head: AnchorHeadConfig | TADHConfig | CenterHeadConfig = field(default_factory=TADHConfig)
     anchors: tuple[AnchorConfig, ...] = (AnchorConfig(),)
     post: PostProcessConfig = field(default_factory=PostProcessConfig)
     point_columns: tuple[str, ...] = ("x", "y", "z", "reflectance")
@@ -143,7 +169,24 @@ class DetectorConfig:
 
     @property
     def class_names(self) -> tuple[str, ...]:
+        if isinstance(self.head, CenterHeadConfig):
+            return tuple(name for group in self.head.class_names_each_head for name in group)
         return tuple(a.class_name for a in self.anchors)
+
+    @property
+    def box_size(self) -> int:
+        return self.head.box_size if isinstance(self.head, CenterHeadConfig) else 7
+
+    @property
+    def nms_groups(self) -> tuple[tuple[int, ...], ...] | None:
+        """Labels suppressed together (CenterPoint: within each head's class group), or None: all together."""
+        if not isinstance(self.head, CenterHeadConfig):
+            return None
+        groups, start = [], 0
+        for names in self.head.class_names_each_head:
+            groups.append(tuple(range(start, start + len(names))))
+            start += len(names)
+        return tuple(groups)
 
     @property
     def bev_shape(self) -> tuple[int, int]:
@@ -169,7 +212,8 @@ class DetectorConfig:
         backbone_type = {"SparseBackboneConfig": SparseBackboneConfig, "PillarVFEConfig": PillarVFEConfig}[
             backbone.pop("kind", "SparseBackboneConfig")]
         neck_type = {"SecondNeckConfig": SecondNeckConfig, "TFRANeckConfig": TFRANeckConfig}[neck.pop("kind")]
-        head_type = {"AnchorHeadConfig": AnchorHeadConfig, "TADHConfig": TADHConfig}[head.pop("kind")]
+        head_type = {"AnchorHeadConfig": AnchorHeadConfig, "TADHConfig": TADHConfig,
+                     "CenterHeadConfig": CenterHeadConfig}[head.pop("kind")]
         return cls(
             name=data["name"],
             voxel=VoxelConfig(**_tuples(data["voxel"])),
@@ -184,7 +228,11 @@ class DetectorConfig:
 
 
 def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return {k: _tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def _tuple(v):
+    return tuple(_tuple(x) if isinstance(x, list) else x for x in v)
 
 
 def tadp_kitti_car() -> DetectorConfig:

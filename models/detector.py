@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .box_coder import apply_direction, decode_boxes
+from .center_head import CenterMaps, decode_every_location, decode_heatmaps
 from .config import DetectorConfig
 from .heads import HeadMaps
 from .ops import sparse as spconv
@@ -22,7 +23,8 @@ class RawDetections:
     """Decoded boxes of one cloud, before NMS.
 
     Attributes:
-        boxes (Tensor[M, 7]): x, y, z, l, w, h, yaw in the LiDAR frame (z at the box centre; metres, radians).
+        boxes (Tensor[M, 7]): x, y, z, l, w, h, yaw in the LiDAR frame (z at the box centre; metres, radians);
+            ``[M, 9]`` with the velocity ``vx, vy`` (m/s) for a CenterPoint head that predicts it.
         scores (Tensor[M]): final scores, descending.
         labels (Tensor[M], int64): index into ``config.class_names``.
     """
@@ -126,8 +128,16 @@ class SingleStageDetector(nn.Module):
                               post.dir_limit_offset)
         return torch.cat([boxes[:, :6], yaw[:, None]], dim=1)
 
+    def _center_decoding(self) -> dict:
+        voxel = self.config.voxel
+        return {"config": self.config.head, "voxel_size": voxel.voxel_size, "point_range": voxel.point_range,
+                "stride": self.config.feature_map_stride}
+
     def decode_all(self, maps: HeadMaps) -> RawDetections:
-        """Head maps of batch 1 -> a box, final score and label for every anchor, in anchor order."""
+        """Head maps of batch 1 -> a box, final score and label for every anchor (every location of every class
+        group, for a CenterPoint head), in anchor order."""
+        if isinstance(maps, CenterMaps):
+            return RawDetections(*decode_every_location(maps, **self._center_decoding()))
         scores, labels = self._scores(maps)
         bins = self.config.post.num_dir_bins
         boxes = self._boxes(self._per_anchor(maps.box, 7), self._per_anchor(maps.dir, bins), self.anchors)
@@ -138,8 +148,14 @@ class SingleStageDetector(nn.Module):
 
         Only the selected anchors are decoded: their residuals and direction logits are gathered straight from
         the ``[A * k, H, W]`` maps (channel ``a * k + j`` at location ``hw`` for anchor ``hw * A + a``), so no
-        map is re-laid out whole; the boxes are those of :meth:`decode_all` at the same anchors."""
+        map is re-laid out whole; the boxes are those of :meth:`decode_all` at the same anchors.
+
+        A CenterPoint head's peaks are decoded per class group (:func:`~.center_head.decode_heatmaps`), the groups
+        concatenated in order."""
         post = self.config.post
+        if isinstance(maps, CenterMaps):
+            return RawDetections(*decode_heatmaps(maps, score_threshold=post.score_threshold,
+                                                  **self._center_decoding()))
         scores, labels = self._scores(maps)
         top_scores, top = torch.topk(scores, min(post.pre_nms_top_k, scores.shape[0]))
         keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted

@@ -16,8 +16,8 @@ import hashlib
 from pathlib import Path
 from typing import Any
 
-from .config import (AnchorConfig, AnchorHeadConfig, DetectorConfig, PillarVFEConfig, PostProcessConfig,
-                     SecondNeckConfig, SparseBackboneConfig, VoxelConfig)
+from .config import (AnchorConfig, AnchorHeadConfig, CenterHeadConfig, DetectorConfig, PillarVFEConfig,
+                     PostProcessConfig, SecondNeckConfig, SparseBackboneConfig, VoxelConfig)
 
 __all__ = ["OpenPCDetConfigError", "SUPPORTED_MODULES", "read_openpcdet_yaml", "detector_config_from_openpcdet",
            "build_model_from_openpcdet", "openpcdet_source"]
@@ -25,10 +25,10 @@ __all__ = ["OpenPCDetConfigError", "SUPPORTED_MODULES", "read_openpcdet_yaml", "
 # MODEL.<section>.NAME values that are implemented, per section.
 SUPPORTED_MODULES: dict[str, tuple[str, ...]] = {
     "VFE": ("MeanVFE", "PillarVFE"),
-    "BACKBONE_3D": ("VoxelBackBone8x",),
+    "BACKBONE_3D": ("VoxelBackBone8x", "VoxelResBackBone8x"),
     "MAP_TO_BEV": ("HeightCompression", "PointPillarScatter"),
     "BACKBONE_2D": ("BaseBEVBackbone",),
-    "DENSE_HEAD": ("AnchorHeadSingle",),
+    "DENSE_HEAD": ("AnchorHeadSingle", "CenterHead"),
 }
 
 
@@ -158,7 +158,10 @@ def _backbone(model: dict) -> tuple[SparseBackboneConfig | PillarVFEConfig, int]
                                    f"BACKBONE_3D {backbone}, MAP_TO_BEV {to_bev}")
     if backbone_cfg.get("last_pad", 0) != 0:
         raise _unsupported("MODEL.BACKBONE_3D.last_pad", backbone_cfg["last_pad"], "conv_out is built with padding 0")
-    return SparseBackboneConfig(), int(_get(to_bev_cfg, "NUM_BEV_FEATURES", "MODEL.MAP_TO_BEV"))
+    bev = int(_get(to_bev_cfg, "NUM_BEV_FEATURES", "MODEL.MAP_TO_BEV"))
+    if backbone == "VoxelResBackBone8x":
+        return SparseBackboneConfig(channels=(16, 32, 64, 128), out_channels=128, residual=True), bev
+    return SparseBackboneConfig(), bev
 
 
 def _neck(model: dict) -> SecondNeckConfig:
@@ -236,6 +239,56 @@ def _post(model: dict, direction: dict) -> PostProcessConfig:
                              max_detections=int(_get(nms, "NMS_POST_MAXSIZE", where)), **direction)
 
 
+_CENTER_BRANCHES = {"center": 2, "center_z": 1, "dim": 3, "rot": 2, "vel": 2}
+
+
+def _center_head(head: dict, class_names: tuple[str, ...]) -> tuple[CenterHeadConfig, int, PostProcessConfig]:
+    where = "MODEL.DENSE_HEAD"
+    if head.get("CLASS_AGNOSTIC", False):
+        raise _unsupported(f"{where}.CLASS_AGNOSTIC", True, "the head is built with one heatmap per class")
+    groups = tuple(tuple(str(n) for n in names if n in class_names)
+                   for names in _get(head, "CLASS_NAMES_EACH_HEAD", where))
+    if sorted(n for g in groups for n in g) != sorted(class_names):
+        raise OpenPCDetConfigError(f"{where}.CLASS_NAMES_EACH_HEAD {[list(g) for g in groups]} must hold each of "
+                                   f"CLASS_NAMES {list(class_names)} once")
+    separate = _get(head, "SEPARATE_HEAD_CFG", where)
+    order = tuple(_get(separate, "HEAD_ORDER", f"{where}.SEPARATE_HEAD_CFG"))
+    head_dict = _get(separate, "HEAD_DICT", f"{where}.SEPARATE_HEAD_CFG")
+    expected = ("center", "center_z", "dim", "rot")
+    if order not in (expected, expected + ("vel",)):
+        raise _unsupported(f"{where}.SEPARATE_HEAD_CFG.HEAD_ORDER", list(order),
+                           "center, center_z, dim, rot (and vel) are decoded, in that order")
+    branches = []
+    for name, spec in head_dict.items():
+        if name not in order or int(spec["out_channels"]) != _CENTER_BRANCHES[name]:
+            raise _unsupported(f"{where}.SEPARATE_HEAD_CFG.HEAD_DICT.{name}", dict(spec),
+                               f"the branches decoded are {_CENTER_BRANCHES} (name: channels)")
+        branches.append((str(name), int(spec["out_channels"]), int(spec["num_conv"])))
+    for key in ("BN_EPS", "BN_MOM"):
+        if key in head:
+            raise _unsupported(f"{where}.{key}", head[key], "the head's BatchNorm has PyTorch's defaults")
+    post = _get(head, "POST_PROCESSING", where)
+    nms = _get(post, "NMS_CONFIG", f"{where}.POST_PROCESSING")
+    if nms.get("NMS_TYPE") != "nms_gpu":
+        raise _unsupported(f"{where}.POST_PROCESSING.NMS_CONFIG.NMS_TYPE", nms.get("NMS_TYPE"),
+                           "rotated BEV NMS per class group (nms_gpu) is implemented; circle_nms is not")
+    config = CenterHeadConfig(
+        class_names_each_head=groups, shared_conv_channel=int(_get(head, "SHARED_CONV_CHANNEL", where)),
+        use_bias_before_norm=bool(head.get("USE_BIAS_BEFORE_NORM", False)),
+        num_hm_conv=int(_get(head, "NUM_HM_CONV", where)), head_dict=tuple(branches), head_order=order,
+        max_obj_per_sample=int(_get(post, "MAX_OBJ_PER_SAMPLE", f"{where}.POST_PROCESSING")),
+        post_center_limit_range=tuple(float(v) for v in _get(post, "POST_CENTER_LIMIT_RANGE",
+                                                               f"{where}.POST_PROCESSING")))
+    stride = int(_get(_get(head, "TARGET_ASSIGNER_CONFIG", where), "FEATURE_MAP_STRIDE",
+                      f"{where}.TARGET_ASSIGNER_CONFIG"))
+    nms_where = f"{where}.POST_PROCESSING.NMS_CONFIG"
+    post_config = PostProcessConfig(score_threshold=float(_get(post, "SCORE_THRESH", f"{where}.POST_PROCESSING")),
+                                    pre_nms_top_k=int(_get(nms, "NMS_PRE_MAXSIZE", nms_where)),
+                                    nms_iou=float(_get(nms, "NMS_THRESH", nms_where)),
+                                    max_detections=int(_get(nms, "NMS_POST_MAXSIZE", nms_where)))
+    return config, stride, post_config
+
+
 def detector_config_from_openpcdet(cfg: dict, name: str) -> DetectorConfig:
     """The :class:`DetectorConfig` of a merged OpenPCDet config (:func:`read_openpcdet_yaml`)."""
     class_names = tuple(str(c) for c in _get(cfg, "CLASS_NAMES", "config"))
@@ -247,10 +300,15 @@ def detector_config_from_openpcdet(cfg: dict, name: str) -> DetectorConfig:
     head_name, head = _module(model, "DENSE_HEAD")
     if head_name is None:
         raise OpenPCDetConfigError("MODEL.DENSE_HEAD is missing")
-    anchors, stride, direction = _anchor_head(head, class_names)
-    config = DetectorConfig(name=name, voxel=voxel, backbone=backbone, neck=neck, head=AnchorHeadConfig(),
-                            anchors=anchors, post=_post(model, direction), point_columns=_point_columns(data),
-                            feature_map_stride=stride)
+    if head_name == "CenterHead":
+        center, stride, post = _center_head(head, class_names)
+        config = DetectorConfig(name=name, voxel=voxel, backbone=backbone, neck=neck, head=center, anchors=(),
+                                post=post, point_columns=_point_columns(data), feature_map_stride=stride)
+    else:
+        anchors, stride, direction = _anchor_head(head, class_names)
+        config = DetectorConfig(name=name, voxel=voxel, backbone=backbone, neck=neck, head=AnchorHeadConfig(),
+                                anchors=anchors, post=_post(model, direction), point_columns=_point_columns(data),
+                                feature_map_stride=stride)
     _check_shapes(config, bev_channels)
     return config
 
@@ -272,8 +330,8 @@ def _check_shapes(config: DetectorConfig, bev_channels: int) -> None:
     neck = config.neck
     head_stride = bev_stride * neck.layer_strides[0] // neck.upsample_strides[0]
     if head_stride != config.feature_map_stride:
-        raise OpenPCDetConfigError(f"the anchors' feature_map_stride is {config.feature_map_stride}, but the head's "
-                                   f"map has stride {head_stride} against the voxel grid")
+        raise OpenPCDetConfigError(f"the head's feature_map_stride is {config.feature_map_stride}, but its map has "
+                                   f"stride {head_stride} against the voxel grid")
 
 
 def openpcdet_source(path: str | Path) -> dict[str, str]:

@@ -14,16 +14,19 @@ __all__ = ["TensorSpec", "INPUTS", "OUTPUTS", "STAGE_OUTPUTS", "ContractError", 
 
 @dataclass(frozen=True)
 class TensorSpec:
-    """``dims``: an int for a fixed size, a str for a named dynamic axis."""
+    """``dims``: an int for a fixed size, a tuple of ints for a fixed size among those (what the model's config
+    decides), a str for a named dynamic axis."""
 
     name: str
     dtype: str  # onnxruntime's type string, e.g. "tensor(float)"
     dims: tuple
 
 
-INPUTS = (TensorSpec("points", "tensor(float)", ("num_points", 4)),)
+# Point columns: x, y, z, reflectance and what an OpenPCDet config adds (a timestamp, an elongation).
+INPUTS = (TensorSpec("points", "tensor(float)", ("num_points", tuple(range(4, 17)))),)
 OUTPUTS = (
-    TensorSpec("boxes", "tensor(float)", ("num_detections", 7)),
+    # x, y, z, l, w, h, yaw, and vx, vy for a model that predicts velocity.
+    TensorSpec("boxes", "tensor(float)", ("num_detections", (7, 9))),
     TensorSpec("scores", "tensor(float)", ("num_detections",)),
     TensorSpec("labels", "tensor(int64)", ("num_detections",)),
 )
@@ -46,6 +49,8 @@ def _check(kind: str, actual, expected) -> None:
         for axis, (got, want) in enumerate(zip(a.shape, e.dims)):
             if isinstance(want, int) and got != want:
                 raise ContractError(f"{kind} {a.name!r}: axis {axis} is {got}, expected {want}")
+            if isinstance(want, tuple) and got not in want:
+                raise ContractError(f"{kind} {a.name!r}: axis {axis} is {got}, expected one of {list(want)}")
             if isinstance(want, str) and isinstance(got, int):
                 raise ContractError(f"{kind} {a.name!r}: axis {axis} is fixed at {got}, expected dynamic ({want})")
 

@@ -43,10 +43,12 @@ class OnnxBackend:
         self.metadata = ModelMetadata.from_props(self.session.get_modelmeta().custom_metadata_map)
         self.post = self.metadata.post
         self.weights = self.metadata.weights
+        self.columns = self.metadata.columns
+        self.point_columns = self.metadata.point_columns
 
     def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The graph's outputs before NMS: boxes ``[M, 7]``, scores ``[M]``, labels ``[M]``."""
-        boxes, scores, labels = self.session.run(None, {"points": as_points(points)})
+        """The graph's outputs before NMS: boxes ``[M, 7 | 9]``, scores ``[M]``, labels ``[M]``."""
+        boxes, scores, labels = self.session.run(None, {"points": as_points(points, self.columns)})
         return boxes, scores, labels
 
 

@@ -28,11 +28,18 @@ class ModelMetadata:
     operating_threshold: dict | None = None  # {"value", "chosen_on", ...} when tadp export chose one
     precision: str = "fp32"  # of the file's arithmetic: fp32, or int8 (QDQ) from tadp export --precision int8
     calibration: dict | None = None  # int8 only: the calibration set and method
+    point_columns: tuple[str, ...] = ("x", "y", "z", "reflectance")  # what the graph reads per point, in order
+    nms_groups: tuple[tuple[int, ...], ...] | None = None  # labels suppressed together (CenterPoint's heads)
+
+    @property
+    def columns(self) -> int:
+        return len(self.point_columns)
 
     @property
     def post(self) -> PostProcessing:
         operating = self.operating_threshold["value"] if self.operating_threshold else None
-        return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections, operating)
+        return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections,
+                              self.nms_groups, operating)
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
@@ -58,4 +65,6 @@ class ModelMetadata:
                                  if "tadp.operating_threshold" in props else None),
             precision=props.get("tadp.precision", "fp32"),
             calibration=json.loads(props["tadp.calibration"]) if "tadp.calibration" in props else None,
+            point_columns=tuple(json.loads(props.get("tadp.point_columns", '["x", "y", "z", "reflectance"]'))),
+            nms_groups=(tuple(tuple(g) for g in nms["groups"]) if nms.get("groups") is not None else None),
         )

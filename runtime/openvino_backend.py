@@ -90,7 +90,8 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
 def run_all(compiled, points: np.ndarray) -> list[np.ndarray]:
     """Every output of ``compiled`` for one cloud, in the graph's order."""
     request = compiled.create_infer_request()  # one per call: requests are not shared across threads
-    return [np.asarray(t) for t in request.infer({"points": as_points(points)}).to_tuple()]
+    columns = compiled.input(0).get_partial_shape()[1].get_length()  # the model's point columns (static)
+    return [np.asarray(t) for t in request.infer({"points": as_points(points, columns)}).to_tuple()]
 
 
 class OpenVinoBackend:
@@ -115,6 +116,8 @@ class OpenVinoBackend:
         self.metadata = ModelMetadata.from_props(read_metadata_props(self.path))
         self.post = self.metadata.post
         self.weights = self.metadata.weights
+        self.columns = self.metadata.columns
+        self.point_columns = self.metadata.point_columns
 
     def raw(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The graph's outputs before NMS: boxes ``[M, 7]``, scores ``[M]``, labels ``[M]`` (int64)."""

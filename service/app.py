@@ -37,7 +37,8 @@ def create_app(settings: Settings | None = None, detector: Detector | None = Non
         state.detector = detector or Detector(settings.model_path, threads=settings.threads,
                                               memory_arena=settings.memory_arena, runtime=settings.runtime,
                                               precision=settings.precision)
-        await run_in_threadpool(state.detector.detect, np.zeros((100, 4), np.float32))  # warm-up
+        await run_in_threadpool(state.detector.detect,  # warm-up
+                                np.zeros((100, state.detector.metadata.columns), np.float32))
         state.ready = True
         yield
         state.ready = False

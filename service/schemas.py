@@ -19,6 +19,9 @@ class BoxOut(BaseModel):
     yaw: float
     score: float
     label: str
+    vx: float | None = Field(None, description="velocity along x, m/s (models that predict it, e.g. CenterPoint "
+                                                "on nuScenes)")
+    vy: float | None = Field(None, description="velocity along y, m/s")
 
 
 class ModelRef(BaseModel):

@@ -79,7 +79,8 @@ def _info(args: argparse.Namespace) -> int:
         raise SystemExit("tadp info: give --frame FILE.bin (or set TADP_KITTI_DIR to the KITTI folder)")
     torch.set_num_threads(args.threads)
     model, name = _model_from_args(args, default_weights=False)
-    points = torch.from_numpy(read_cloud(frame))
+    # A KITTI frame; a model that reads more columns (a timestamp) gets zeros there.
+    points = torch.from_numpy(_with_columns(read_cloud(frame), model.config.point_features))
     costs = stage_costs(model, points)
     total_params = sum(c.parameters for c in costs)
     print(f"{name}: {total_params:,} parameters; frame {frame} ({len(points)} points), "
@@ -248,10 +249,11 @@ def _parity(args: argparse.Namespace) -> int:
     frames = args.frames or _kitti_frames()
     if not frames:
         raise SystemExit("tadp parity: no frames: pass --frames FILE.bin ... or set TADP_KITTI_DIR")
-    clouds = {Path(f).stem: read_cloud(f) for f in frames}
+    meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
+    extra = meta.point_columns[4:]  # read after x, y, z, intensity (.bin: the next values, --point-dim)
+    clouds = {Path(f).stem: read_cloud(f, args.point_dim or meta.columns, extra) for f in frames}
     if not args.no_robustness:
         clouds |= robustness_clouds(next(iter(clouds.values())), np.random.default_rng(0))
-    meta = ModelMetadata.from_props(create_session(args.onnx).get_modelmeta().custom_metadata_map)
     if args.openpcdet_config is not None:
         from tadp.models.openpcdet import (OpenPCDetConfigError, detector_config_from_openpcdet,
                                            read_openpcdet_yaml)
@@ -489,6 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
     parity.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml",
                         help="check that the file was exported from this OpenPCDet config")
     parity.add_argument("--frames", nargs="*", default=None, help="KITTI .bin files (default: $TADP_KITTI_DIR)")
+    parity.add_argument("--point-dim", type=int, default=None,
+                        help=".bin files: float32 values per point (default: the columns the model reads)")
     parity.add_argument("--no-robustness", action="store_true", help="skip the empty / NaN / over-cap clouds")
     parity.add_argument("--tolerance", type=float, default=None,
                         help="stage bound (default: the precision's gate: f32 1e-4, bf16 0.25; int8 files: none)")

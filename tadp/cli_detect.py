@@ -61,9 +61,10 @@ def main(args) -> int:
         from tqdm import tqdm
 
         iterator = tqdm(files, desc="detect", unit="cloud")
+    extra = tuple(getattr(pipeline.backend, "point_columns", ())[4:])  # read after x, y, z, intensity
     results = []
     for path in iterator:
-        points = read_cloud(path, point_dim=args.point_dim)
+        points = read_cloud(path, point_dim=args.point_dim, extra_columns=extra)
         result = pipeline.detect(points, args.score_threshold, args.nms_iou, args.max_detections)
         results.append({"file": str(path), "num_points": result.num_points,
                         "num_points_dropped": result.num_points_dropped,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["second_state_dict", "pointpillar_state_dict", "save_openpcdet_checkpoint"]
+__all__ = ["second_state_dict", "pointpillar_state_dict", "centerpoint_state_dict", "save_openpcdet_checkpoint"]
 
 
 class _Layout:
@@ -31,6 +31,50 @@ class _Layout:
 
     def b(self, key: str, c: int, mean: float = 0.0) -> None:
         self.state[key] = torch.randn(c, generator=self.gen) * 0.1 + mean
+
+
+def _voxel_res_backbone_8x(layout: _Layout, in_channels: int) -> None:
+    """OpenPCDet ``VoxelResBackBone8x``: conv_input, then per stage a strided post_act_block (not in conv1) and two
+    ``SparseBasicBlock`` s (``conv1`` / ``conv2`` submanifold with bias, ``bn1`` / ``bn2``); widths 16, 32, 64, 128."""
+    layout.w("backbone_3d.conv_input.0.weight", 16, 3, 3, 3, in_channels)
+    layout.bn("backbone_3d.conv_input.1", 16)
+    widths = {1: 16, 2: 32, 3: 64, 4: 128}
+    for stage, width in widths.items():
+        first = 0
+        if stage > 1:
+            layout.w(f"backbone_3d.conv{stage}.0.0.weight", width, 3, 3, 3, widths[stage - 1])
+            layout.bn(f"backbone_3d.conv{stage}.0.1", width)
+            first = 1
+        for i in (first, first + 1):
+            for conv in (1, 2):
+                prefix = f"backbone_3d.conv{stage}.{i}"
+                layout.state[f"{prefix}.conv{conv}.weight"] = torch.randn(
+                    width, 3, 3, 3, width, generator=layout.gen) * (0.5 / (27 * width)) ** 0.5
+                layout.b(f"{prefix}.conv{conv}.bias", width)
+                layout.bn(f"{prefix}.bn{conv}", width)
+    layout.w("backbone_3d.conv_out.0.weight", 128, 3, 1, 1, 128)
+    layout.bn("backbone_3d.conv_out.1", 128)
+
+
+def _center_head(layout: _Layout, in_channels: int, groups: list[int], with_velocity: bool, hm_bias: float) -> None:
+    """OpenPCDet ``CenterHead``: ``shared_conv`` (Conv3x3 with bias, USE_BIAS_BEFORE_NORM, BatchNorm2d, ReLU), then
+    per class group a ``SeparateHead``: each branch (``center`` 2, ``center_z`` 1, ``dim`` 3, ``rot`` 2, ``vel`` 2,
+    ``hm`` one per class) is ``0`` = (Conv3x3 with bias, BatchNorm2d, ReLU) and ``1`` = Conv3x3 with bias."""
+    layout.w("dense_head.shared_conv.0.weight", 64, in_channels, 3, 3)
+    layout.b("dense_head.shared_conv.0.bias", 64)
+    layout.bn("dense_head.shared_conv.1", 64)
+    branches = {"center": (2, 0.0), "center_z": (1, -1.0), "dim": (3, 0.5), "rot": (2, 0.7)}
+    if with_velocity:
+        branches["vel"] = (2, 0.0)
+    for h, classes in enumerate(groups):
+        for name, (out, bias) in {**branches, "hm": (classes, hm_bias)}.items():
+            prefix = f"dense_head.heads_list.{h}.{name}"
+            layout.w(f"{prefix}.0.0.weight", 64, 64, 3, 3)
+            layout.b(f"{prefix}.0.0.bias", 64)
+            layout.bn(f"{prefix}.0.1", 64)
+            scale = 1.5 if name == "hm" else 0.3
+            layout.state[f"{prefix}.1.weight"] = torch.randn(out, 64, 3, 3, generator=layout.gen) * scale / 24.0
+            layout.b(f"{prefix}.1.bias", out, bias)
 
 
 def _voxel_backbone_8x(layout: _Layout, in_channels: int) -> None:
@@ -93,6 +137,24 @@ def pointpillar_state_dict(seed: int = 0) -> dict[str, torch.Tensor]:
     layout.bn("vfe.pfn_layers.0.norm", 64)
     _base_bev_backbone(layout, 64, (3, 5, 5), (64, 128, 256), (1, 2, 4), (128, 128, 128))
     _anchor_head_single(layout, 384, 6, 3, cls_bias=-5.8, cls_scale=0.2, box_scale=0.03)
+    return layout.state
+
+
+def centerpoint_state_dict(dataset: str, seed: int = 0) -> dict[str, torch.Tensor]:
+    """``nuscenes``: ``cbgs_voxel0075_res3d_centerpoint.yaml`` (VoxelResBackBone8x on 5 point features, six heads
+    of 1, 2, 2, 1, 2, 2 classes with velocity); ``waymo``: ``centerpoint_without_resnet.yaml`` (VoxelBackBone8x on
+    5 point features, one head of 3 classes, no velocity). Both: HeightCompression (256), BaseBEVBackbone
+    [5, 5] / [128, 256] / up [1, 2] x [256, 256], CenterHead with SHARED_CONV_CHANNEL 64."""
+    layout = _Layout(seed)
+    if dataset == "nuscenes":
+        _voxel_res_backbone_8x(layout, 5)
+    else:
+        _voxel_backbone_8x(layout, 5)
+    _base_bev_backbone(layout, 256, (5, 5), (128, 256), (1, 2), (256, 256))
+    if dataset == "nuscenes":
+        _center_head(layout, 512, [1, 2, 2, 1, 2, 2], with_velocity=True, hm_bias=-5.5)
+    else:
+        _center_head(layout, 512, [3], with_velocity=False, hm_bias=-4.5)
     return layout.state
 
 

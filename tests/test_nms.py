@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from tadp.core.geometry import bev_iou
-from tadp.core.nms import rotated_nms
+from tadp.core.nms import grouped_nms, rotated_nms
 
 
 def expected_fn(boxes, scores, threshold, limit=None):
@@ -70,3 +70,29 @@ def test_rotated_duplicate_is_suppressed_but_rotated_neighbour_kept():
     crossing = [10, 5, -1, 4, 1.6, 1.5, 0.3 + np.pi / 2]  # IoU 1.6^2 / (2 * 6.4 - 2.56) = 0.25
     keep = rotated_nms(np.array([car, same, crossing]), np.array([0.9, 0.8, 0.7]), 0.3)
     assert keep.tolist() == [0, 2]
+
+
+def test_tied_scores_give_the_same_result_in_any_input_order():
+    """Two runtimes may list boxes of equal score in different orders: NMS must depend only on the set."""
+    rng = np.random.default_rng(0)
+    boxes = np.zeros((40, 7))
+    boxes[:, :2] = rng.uniform(0, 6, (40, 2))
+    boxes[:, 2:6] = (0.0, 2.0, 1.0, 1.5)
+    boxes[:, 6] = rng.uniform(-np.pi, np.pi, 40)
+    scores = np.repeat([0.9, 0.5], 20)
+    reference = rotated_nms(boxes, scores, 0.1)
+    for seed in range(5):
+        perm = np.random.default_rng(seed).permutation(40)
+        kept = rotated_nms(boxes[perm], scores[perm], 0.1)
+        assert sorted(perm[kept].tolist()) == sorted(reference.tolist())
+
+
+def test_grouped_nms_suppresses_within_groups_only():
+    box = np.array([[0.0, 0, 0, 4, 2, 1.5, 0]])
+    boxes = np.repeat(box, 3, axis=0)  # three identical boxes
+    scores = np.array([0.9, 0.8, 0.7])
+    labels = np.array([0, 1, 2])
+    assert grouped_nms(boxes, scores, labels, 0.1, 10, None).tolist() == [0]  # class-agnostic
+    assert grouped_nms(boxes, scores, labels, 0.1, 10, ((0, 1), (2,))).tolist() == [0, 2]
+    assert grouped_nms(boxes, scores, labels, 0.1, 10, ((0,), (1,), (2,))).tolist() == [0, 1, 2]
+    assert grouped_nms(boxes[:0], scores[:0], labels[:0], 0.1, 10, ((0,),)).tolist() == []

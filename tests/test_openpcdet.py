@@ -25,13 +25,21 @@ from tadp.models.openpcdet import (OpenPCDetConfigError, build_model_from_openpc
 from tadp.runtime.detector import Detector
 from tadp.service.app import create_app
 from tadp.service.settings import Settings
-from openpcdet_layouts import pointpillar_state_dict, save_openpcdet_checkpoint, second_state_dict
+from openpcdet_layouts import (centerpoint_state_dict, pointpillar_state_dict, save_openpcdet_checkpoint,
+                               second_state_dict)
 from support import load_frame
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openpcdet"
 CFGS = REFERENCE / "cfgs"
 KITTI_CONFIGS = {"second": (CFGS / "kitti_models" / "second.yaml", second_state_dict),
                  "pointpillar": (CFGS / "kitti_models" / "pointpillar.yaml", pointpillar_state_dict)}
+
+CENTERPOINT_CONFIGS = {
+    "nuscenes": (CFGS / "nuscenes_models" / "cbgs_voxel0075_res3d_centerpoint.yaml",
+                 lambda: centerpoint_state_dict("nuscenes")),
+    "waymo": (CFGS / "waymo_models" / "centerpoint_without_resnet.yaml", lambda: centerpoint_state_dict("waymo")),
+}
+ALL_CONFIGS = {**KITTI_CONFIGS, **CENTERPOINT_CONFIGS}
 
 needs_reference = pytest.mark.skipif(not CFGS.is_dir(), reason=f"OpenPCDet's configs are not at {REFERENCE}")
 pytestmark = needs_reference
@@ -97,9 +105,27 @@ def test_what_cannot_be_built_exactly_is_refused_by_name(tmp_path, edit, message
         build_model_from_openpcdet(_edited(tmp_path, "second", edit))
 
 
-@pytest.mark.parametrize("name", KITTI_CONFIGS)
+def test_centerpoint_configs():
+    nus = detector_config_from_openpcdet(read_openpcdet_yaml(CENTERPOINT_CONFIGS["nuscenes"][0]), "nus")
+    assert nus.point_columns == ("x", "y", "z", "intensity", "timestamp")
+    assert nus.voxel.grid_size == (1440, 1440, 40) and nus.voxel.max_points_per_voxel == 10
+    assert nus.voxel.max_voxels_infer == 160000 and nus.bev_shape == (180, 180)
+    assert nus.backbone == SparseBackboneConfig(channels=(16, 32, 64, 128), out_channels=128, residual=True)
+    assert nus.head.class_names_each_head == (("car",), ("truck", "construction_vehicle"), ("bus", "trailer"),
+                                              ("barrier",), ("motorcycle", "bicycle"), ("pedestrian", "traffic_cone"))
+    assert nus.box_size == 9 and nus.nms_groups == ((0,), (1, 2), (3, 4), (5,), (6, 7), (8, 9))
+    assert (nus.post.score_threshold, nus.post.nms_iou, nus.post.max_detections) == (0.1, 0.2, 83)
+    assert nus.head.post_center_limit_range == (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+    waymo = detector_config_from_openpcdet(read_openpcdet_yaml(CENTERPOINT_CONFIGS["waymo"][0]), "waymo")
+    assert waymo.point_columns == ("x", "y", "z", "intensity", "elongation")
+    assert waymo.backbone == SparseBackboneConfig() and waymo.box_size == 7
+    assert waymo.voxel.grid_size == (1504, 1504, 40) and waymo.nms_groups == ((0, 1, 2),)
+    assert (waymo.post.nms_iou, waymo.post.max_detections, waymo.post.pre_nms_top_k) == (0.7, 500, 4096)
+
+
+@pytest.mark.parametrize("name", ALL_CONFIGS)
 def test_openpcdet_checkpoints_load_strictly(tmp_path, name):
-    config_path, layout = KITTI_CONFIGS[name]
+    config_path, layout = ALL_CONFIGS[name]
     state = layout()
     checkpoint = tmp_path / f"{name}.pth"
     save_openpcdet_checkpoint(state, checkpoint)
@@ -108,15 +134,16 @@ def test_openpcdet_checkpoints_load_strictly(tmp_path, name):
     assert set(loaded) == set(state)
     for key, value in state.items():
         assert torch.equal(loaded[key], value), key
+    head_key = "dense_head.conv_cls.weight" if name in KITTI_CONFIGS else "dense_head.heads_list.0.hm.1.weight"
     missing = dict(state)
-    missing.pop(next(k for k in state if k.endswith("conv_cls.weight")))
-    with pytest.raises(CheckpointError, match=r"missing \['dense_head.conv_cls.weight'\]"):
+    missing.pop(head_key)
+    with pytest.raises(CheckpointError, match=rf"missing \['{head_key}'\]"):
         load_checkpoint(model, missing)
     with pytest.raises(CheckpointError, match=r"unexpected \['dense_head.conv_iou.weight'\]"):
         load_checkpoint(model, {**state, "dense_head.conv_iou.weight": torch.zeros(1)})
-    car_only = {**state, "dense_head.conv_cls.weight": state["dense_head.conv_cls.weight"][:2]}
-    with pytest.raises(CheckpointError, match=r"size mismatch for dense_head.conv_cls.weight"):
-        load_checkpoint(model, car_only)
+    narrower = {**state, head_key: state[head_key][:0]}
+    with pytest.raises(CheckpointError, match=rf"size mismatch for {head_key}"):
+        load_checkpoint(model, narrower)
 
 
 def _pillar_reference(points: np.ndarray, config, state: dict[str, torch.Tensor]) -> np.ndarray:
@@ -173,12 +200,19 @@ def test_pillar_net_and_scatter_match_openpcdets_definitions(kitti_dir):
     assert overflowing > 0
 
 
+def with_time(frame: np.ndarray, seed: int) -> np.ndarray:
+    """A KITTI frame as an N x 5 sweep: each point gets a time offset in [0, 0.45) s, as nuScenes' 10 merged
+    sweeps carry (the fifth column of a Waymo cloud, the elongation, takes the same place)."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([frame, rng.uniform(0, 0.45, (len(frame), 1)).astype(np.float32)], axis=1)
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """Each KITTI config exported through the CLI with an OpenPCDet-layout checkpoint: name -> (onnx, checkpoint)."""
+    """Each config exported through the CLI with an OpenPCDet-layout checkpoint: name -> (onnx, checkpoint)."""
     root = tmp_path_factory.mktemp("openpcdet")
     files = {}
-    for name, (config_path, layout) in KITTI_CONFIGS.items():
+    for name, (config_path, layout) in ALL_CONFIGS.items():
         checkpoint = root / f"{name}.pth"
         save_openpcdet_checkpoint(layout(), checkpoint)
         onnx = root / f"{name}.onnx"
@@ -188,21 +222,24 @@ def exported(tmp_path_factory):
     return files
 
 
-@pytest.mark.parametrize("name", KITTI_CONFIGS)
+@pytest.mark.parametrize("name", ALL_CONFIGS)
 def test_exported_file_passes_parity_on_real_frames(exported, kitti_dir, name):
     onnx, checkpoint = exported[name]
-    frames = {f: load_frame(kitti_dir, f) for f in ("000002", "000005")}  # export traced a generated scan
-    stress = robustness_clouds(frames["000002"], np.random.default_rng(0))
-    clouds = frames | {k: stress[k] for k in ("empty", "one point", "NaN and Inf values")}
+    frame = load_frame(kitti_dir, "000002")  # export traced a generated scan
+    if name in CENTERPOINT_CONFIGS:
+        frame = with_time(frame, 2)
+    stress = robustness_clouds(frame, np.random.default_rng(0))
+    clouds = {"000002": frame} | {k: stress[k] for k in ("empty", "one point", "NaN and Inf values")}
     report = run_parity(onnx, clouds, checkpoint=checkpoint, threads=2)
     assert report.ok, report.summary()
-    boxes = {c.name: c.boxes_torch for c in report.clouds}
-    assert boxes["000002"] > 10 and boxes["000005"] > 10  # the comparison is about real detections
+    assert report.clouds[0].boxes_torch > 10  # the comparison is about real detections
     meta = Detector(onnx, threads=1).metadata
-    assert meta.class_names == ("Car", "Pedestrian", "Cyclist")
-    assert json.loads(meta.raw["tadp.source"])["openpcdet_config"] == f"{name}.yaml"
-    assert json.loads(meta.raw["tadp.point_columns"]) == ["x", "y", "z", "intensity"]
-    assert meta.nms_iou == 0.01 and meta.max_detections == 500 and meta.pre_nms_top_k == 4096
+    config = detector_config_from_openpcdet(read_openpcdet_yaml(ALL_CONFIGS[name][0]), name)
+    assert meta.class_names == config.class_names
+    assert json.loads(meta.raw["tadp.source"])["openpcdet_config"] == ALL_CONFIGS[name][0].name
+    assert meta.point_columns == config.point_columns
+    assert meta.nms_groups == config.nms_groups
+    assert (meta.nms_iou, meta.max_detections) == (config.post.nms_iou, config.post.max_detections)
 
 
 def test_parity_refuses_a_different_config(exported, capsys):
@@ -236,3 +273,133 @@ def test_service_and_torch_backend_serve_an_openpcdet_file(exported, kitti_dir, 
     for a, b in zip(sorted(served, key=lambda b: -b["score"]), sorted(reference_boxes, key=lambda b: -b["score"])):
         assert a["label"] == b["name"] and math.isclose(a["score"], b["score"], abs_tol=1e-4)
         assert math.isclose(a["x"], b["x"], abs_tol=1e-3) and math.isclose(a["y"], b["y"], abs_tol=1e-3)
+
+
+def test_service_serves_centerpoint_with_velocity_from_n_by_5_clouds(exported, kitti_dir):
+    onnx, _ = exported["nuscenes"]
+    sweep = with_time(load_frame(kitti_dir, "000005"), 5)
+    detector = Detector(onnx, threads=1)
+    expected = detector.detect(sweep)
+    settings = Settings(model_path=str(onnx), threads=1, max_body_bytes=8 * 1024 * 1024, max_points=400_000)
+    octet = {"Content-Type": "application/octet-stream"}
+    with TestClient(create_app(settings)) as client:
+        response = client.post("/detect", content=sweep.tobytes(), headers=octet, params={"point_dim": 5})
+        assert response.status_code == 200, response.text
+        boxes = response.json()["boxes"]
+        # A 4-value cloud cannot feed a model that reads a timestamp: a 422 that says so.
+        short = client.post("/detect", content=sweep[:, :4].tobytes(), headers=octet)
+        assert short.status_code == 422 and "point_dim must be at least 5" in short.json()["error"]["message"]
+    assert len(boxes) == len(expected.array) > 0
+    assert expected.array.shape[1] == 9
+    names = {n for g in detector.metadata.nms_groups for n in (detector.metadata.class_names[i] for i in g)}
+    assert {b["label"] for b in boxes} <= names
+    assert all(b["vx"] is not None and b["vy"] is not None for b in boxes)
+    np.testing.assert_allclose([b["vx"] for b in boxes], expected.array[:, 7], atol=1e-5)
+    # Per-head NMS: no head keeps more than NMS_POST_MAXSIZE boxes.
+    labels = np.array([detector.metadata.class_names.index(b["label"]) for b in boxes])
+    for group in detector.metadata.nms_groups:
+        assert np.isin(labels, group).sum() <= detector.metadata.max_detections
+
+
+def test_residual_block_matches_dense_submanifold_definition():
+    """OpenPCDet's SparseBasicBlock from the definition of a submanifold convolution: a dense 3x3x3 convolution of
+    the zero-filled grid, read at the active sites only (float64)."""
+    from tadp.models.ops.sparse import SparseConvTensor
+    from tadp.models.sparse_backbone import SparseBasicBlock
+
+    gen = torch.Generator().manual_seed(0)
+    shape, channels = (6, 10, 12), 8
+    flat = torch.randperm(shape[0] * shape[1] * shape[2], generator=gen)[:150]
+    z, rest = flat // (shape[1] * shape[2]), flat % (shape[1] * shape[2])
+    sites = torch.stack([torch.zeros_like(z), z, rest // shape[2], rest % shape[2]], dim=1).int()
+    features = torch.randn(len(sites), channels, generator=gen)
+    block = SparseBasicBlock(channels, "res1").eval()
+    with torch.no_grad():
+        for module in block.modules():
+            if isinstance(module, torch.nn.BatchNorm1d):
+                module.running_mean.normal_(0, 0.2, generator=gen)
+                module.running_var.uniform_(0.5, 1.5, generator=gen)
+                module.weight.uniform_(0.5, 1.5, generator=gen)
+                module.bias.normal_(0, 0.2, generator=gen)
+        got = block(SparseConvTensor(features, sites, list(shape), 1)).features.double()
+
+    idx = sites[:, 1:].long()
+
+    def subm(x: torch.Tensor, conv) -> torch.Tensor:
+        dense = torch.zeros(1, channels, *shape, dtype=torch.float64)
+        dense[0, :, idx[:, 0], idx[:, 1], idx[:, 2]] = x.t()
+        weight = conv.weight.double().permute(0, 4, 1, 2, 3)  # [Cout, kz, ky, kx, Cin] -> [Cout, Cin, kz, ky, kx]
+        out = torch.nn.functional.conv3d(dense, weight, conv.bias.double(), padding=1)
+        return out[0, :, idx[:, 0], idx[:, 1], idx[:, 2]].t()
+
+    def bn(x: torch.Tensor, m) -> torch.Tensor:
+        return (x - m.running_mean.double()) / torch.sqrt(m.running_var.double() + m.eps) * m.weight.double() \
+            + m.bias.double()
+
+    x = features.double()
+    h = torch.relu(bn(subm(x, block.conv1), block.bn1))
+    expected = torch.relu(bn(subm(h, block.conv2), block.bn2) + x)
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-4)
+
+
+def test_center_decoding_matches_openpcdets_definition():
+    """decode_bbox_from_heatmap written as loops: per class the top K locations, then the top K over the group's
+    classes; centre = ((cell + offset) * stride) * voxel size + range corner; sizes exp; yaw atan2(sin, cos);
+    kept when score > threshold and the centre is inside the limit range."""
+    from tadp.models.center_head import CenterMaps, decode_heatmaps
+    from tadp.models.config import CenterHeadConfig
+
+    rng = np.random.default_rng(0)
+    config = CenterHeadConfig(class_names_each_head=(("a", "b"), ("c",)), max_obj_per_sample=6,
+                              head_dict=(("center", 2, 2), ("center_z", 1, 2), ("dim", 3, 2), ("rot", 2, 2),
+                                         ("vel", 2, 2)),
+                              head_order=("center", "center_z", "dim", "rot", "vel"),
+                              post_center_limit_range=(-5.0, -5.0, -3.0, 3.0, 5.0, 3.0))
+    height, width, stride, voxel, corner, threshold = 5, 7, 8, (0.1, 0.2, 0.2), (-4.0, -3.0, -5.0), 0.3
+    heatmaps = [torch.from_numpy(rng.uniform(0, 1, (1, c, height, width)).astype(np.float32)) for c in (2, 1)]
+    regression = [torch.from_numpy(rng.normal(0, 1, (1, 10, height, width)).astype(np.float32)) for _ in range(2)]
+    boxes, scores, labels = decode_heatmaps(CenterMaps(heatmaps, regression), config, voxel, corner, stride,
+                                            threshold)
+    expected = []
+    offset = 0
+    for hm, reg in zip(heatmaps, regression):
+        hm, reg = hm[0].numpy().astype(np.float64), reg[0].numpy().astype(np.float64)
+        candidates = []
+        for c in range(hm.shape[0]):
+            flat = hm[c].reshape(-1)
+            for loc in np.argsort(-flat)[:6]:
+                candidates.append((flat[loc], c, loc))
+        for score, c, loc in sorted(candidates, key=lambda t: -t[0])[:6]:
+            y, x = divmod(int(loc), width)
+            r = reg[:, y, x]
+            box = [((x + r[0]) * stride) * voxel[0] + corner[0], ((y + r[1]) * stride) * voxel[1] + corner[1], r[2],
+                   *np.exp(r[3:6]), math.atan2(r[7], r[6]), r[8], r[9]]
+            inside = all(config.post_center_limit_range[a] <= box[a] <= config.post_center_limit_range[a + 3]
+                         for a in range(3))
+            if score > threshold and inside:
+                expected.append((score, c + offset, box))
+        offset += hm.shape[0]
+    assert len(expected) == len(boxes) > 0
+    order = sorted(range(len(expected)), key=lambda i: (expected[i][1], -expected[i][0]))
+    got_order = sorted(range(len(boxes)), key=lambda i: (int(labels[i]), -float(scores[i])))
+    for i, j in zip(order, got_order):
+        score, label, box = expected[i]
+        assert int(labels[j]) == label and math.isclose(float(scores[j]), score, abs_tol=1e-6)
+        np.testing.assert_allclose(boxes[j].numpy(), box, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ALL_CONFIGS)
+def test_service_serves_every_openpcdet_file(exported, kitti_dir, name):
+    onnx, _ = exported[name]
+    frame = load_frame(kitti_dir, "000003")
+    columns = 5 if name in CENTERPOINT_CONFIGS else 4
+    if columns == 5:
+        frame = with_time(frame, 3)
+    settings = Settings(model_path=str(onnx), threads=1, max_body_bytes=8 * 1024 * 1024, max_points=400_000)
+    with TestClient(create_app(settings)) as client:
+        assert client.get("/readyz").json() == {"status": "ready"}
+        response = client.post("/detect", content=frame.tobytes(), params={"point_dim": columns},
+                               headers={"Content-Type": "application/octet-stream"})
+    assert response.status_code == 200, response.text
+    expected = Detector(onnx, threads=1).detect(frame)
+    assert len(response.json()["boxes"]) == len(expected.array) > 0

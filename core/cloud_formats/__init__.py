@@ -83,10 +83,10 @@ def decode_cloud(data: bytes, kind: str | CloudFormat, limits: DecodeLimits = De
     return fmt.read(data, limits)
 
 
-def read_cloud(path: str | Path, point_dim: int = 4) -> np.ndarray:
-    """``[N, 4]`` float32 from a file, by its suffix (see :data:`FORMATS`)."""
+def read_cloud(path: str | Path, point_dim: int = 4, extra_columns: tuple[str, ...] = ()) -> np.ndarray:
+    """``[N, 4 + len(extra_columns)]`` float32 from a file, by its suffix (see :data:`FORMATS`)."""
     path = Path(path)
     fmt = format_for_suffix(path.suffix)
     if fmt is None:
         raise CloudFormatError(f"{path}: unknown point-cloud format {path.suffix!r} (use {', '.join(suffixes())})")
-    return fmt.read(path.read_bytes(), DecodeLimits(point_dim=point_dim))
+    return fmt.read(path.read_bytes(), DecodeLimits(point_dim=point_dim, extra_columns=tuple(extra_columns)))

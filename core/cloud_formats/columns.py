@@ -20,16 +20,19 @@ def check_unique(names: list[str], what: str, ignore: tuple[str, ...] = ()) -> N
         seen.add(name)
 
 
-def xyzi(columns: dict[str, np.ndarray], count: int) -> np.ndarray:
-    """``[count, 4]`` float32: x, y, z and the first intensity-like column (0 when there is none)."""
-    missing = [c for c in "xyz" if c not in columns]
+def xyzi(columns: dict[str, np.ndarray], count: int, extra: tuple[str, ...] = ()) -> np.ndarray:
+    """``[count, 4 + len(extra)]`` float32: x, y, z, the first intensity-like column (0 when there is none), then
+    the fields named in ``extra`` (each required)."""
+    missing = [c for c in ("x", "y", "z", *extra) if c not in columns]
     if missing:
         raise CloudFormatError(f"the cloud has no {', '.join(missing)} field")
     intensity = next((columns[n] for n in INTENSITY_NAMES if n in columns), None)
-    out = np.zeros((count, 4), dtype=np.float32)
+    out = np.zeros((count, 4 + len(extra)), dtype=np.float32)
     with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32 becomes inf, as numpy casts
         for k, name in enumerate("xyz"):
             out[:, k] = columns[name]
         if intensity is not None:
             out[:, 3] = intensity
+        for k, name in enumerate(extra):
+            out[:, 4 + k] = columns[name]
     return out

@@ -25,12 +25,20 @@ class CloudTooLarge(CloudFormatError):
 
 @dataclass(frozen=True)
 class DecodeLimits:
-    """``point_dim``: float32 values per point of a headerless ``.bin`` body (the first four are used);
-    ``max_points`` and ``max_bytes``: refuse clouds that declare, or inflate to, more (None: no limit)."""
+    """``point_dim``: float32 values per point of a headerless ``.bin`` body; ``max_points`` and ``max_bytes``:
+    refuse clouds that declare, or inflate to, more (None: no limit). ``extra_columns``: what the model reads
+    after x, y, z, intensity (an OpenPCDet nuScenes model: ``("timestamp",)``): the next columns of a ``.bin`` or
+    ``.npy`` cloud, the fields of those names in a PCD or PLY file."""
 
     point_dim: int = 4
     max_points: int | None = None
     max_bytes: int | None = None
+    extra_columns: tuple[str, ...] = ()
+
+    @property
+    def columns(self) -> int:
+        """Values per point of a decoded cloud."""
+        return 4 + len(self.extra_columns)
 
     def check_points(self, count: int) -> None:
         if self.max_points is not None and count > self.max_points:

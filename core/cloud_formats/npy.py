@@ -77,7 +77,10 @@ def read_npy(data: bytes, limits: DecodeLimits = DecodeLimits()) -> np.ndarray:
     if len(data) - offset < expected:
         raise CloudFormatError(f".npy header declares {expected} bytes of data but the body holds "
                                f"{len(data) - offset}")
+    if cols < limits.columns:
+        raise CloudFormatError(f".npy has {cols} columns; the model reads {limits.columns} (x, y, z, intensity, "
+                               f"{', '.join(limits.extra_columns)})")
     array = np.frombuffer(data, dtype=dtype, count=rows * cols, offset=offset)
     array = array.reshape(cols, rows).T if fortran else array.reshape(rows, cols)
     with np.errstate(over="ignore"):
-        return np.ascontiguousarray(array[:, :4], dtype=np.float32)
+        return np.ascontiguousarray(array[:, :limits.columns], dtype=np.float32)

@@ -127,19 +127,19 @@ def read_pcd(data: bytes, limits: DecodeLimits = DecodeLimits()) -> np.ndarray:
     point_size = sum(s * c for s, c in zip(sizes, counts))
     body = data[offset:]
     if kind == "ascii":
-        return _ascii(body, names, counts, points)
+        return _ascii(body, names, counts, points, limits.extra_columns)
     if kind == "binary":
         if len(body) < points * point_size:
             raise CloudFormatError(f"PCD declares {points * point_size} bytes of points, body holds {len(body)}")
         record = np.dtype([(f"f{k}", dt, (c,)) for k, (dt, c) in enumerate(zip(dtypes, counts))])
         table = np.frombuffer(body, dtype=record, count=points)
-        return xyzi({n: table[f"f{k}"][:, 0] for k, n in enumerate(names)}, points)
+        return xyzi({n: table[f"f{k}"][:, 0] for k, n in enumerate(names)}, points, limits.extra_columns)
     if kind == "binary_compressed":
         return _compressed(body, names, dtypes, counts, points, point_size, limits)
     raise CloudFormatError(f"PCD DATA {kind!r} is not ascii, binary or binary_compressed")
 
 
-def _ascii(body: bytes, names: list[str], counts: list[int], points: int) -> np.ndarray:
+def _ascii(body: bytes, names: list[str], counts: list[int], points: int, extra: tuple[str, ...] = ()) -> np.ndarray:
     rows = [r for r in body.decode("ascii", "replace").split("\n") if r.strip()]
     if len(rows) < points:
         raise CloudFormatError(f"PCD declares {points} points but the body has {len(rows)} lines")
@@ -155,7 +155,7 @@ def _ascii(body: bytes, names: list[str], counts: list[int], points: int) -> np.
     except ValueError:
         raise CloudFormatError("PCD ascii body holds a value that is not a number") from None
     positions = np.cumsum([0] + counts[:-1])
-    return xyzi({n: table[:, p] for n, p in zip(names, positions)}, points)
+    return xyzi({n: table[:, p] for n, p in zip(names, positions)}, points, extra)
 
 
 def _compressed(body: bytes, names, dtypes, counts, points: int, point_size: int,
@@ -179,4 +179,4 @@ def _compressed(body: bytes, names, dtypes, counts, points: int, point_size: int
     for name, dt, count in zip(names, dtypes, counts):  # field-major layout
         columns[name] = np.frombuffer(raw, dtype=dt, count=points * count, offset=position)[::count]
         position += points * dt.itemsize * count
-    return xyzi(columns, points)
+    return xyzi(columns, points, limits.extra_columns)

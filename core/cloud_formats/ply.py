@@ -88,10 +88,10 @@ def read_ply(data: bytes, limits: DecodeLimits = DecodeLimits()) -> np.ndarray:
             table = np.array(values, dtype=np.float64).reshape(vertices, len(names))
         except ValueError:
             raise CloudFormatError("PLY ascii body holds a value that is not a number") from None
-        return xyzi({n: table[:, k] for k, n in enumerate(names)}, vertices)
+        return xyzi({n: table[:, k] for k, n in enumerate(names)}, vertices, limits.extra_columns)
     order = "<" if encoding == "binary_little_endian" else ">"
     record = np.dtype([(n, order + TYPES[t]) for n, t in properties])
     if len(body) < vertices * record.itemsize:
         raise CloudFormatError(f"PLY declares {vertices * record.itemsize} bytes of vertices, body holds {len(body)}")
     table = np.frombuffer(body, dtype=record, count=vertices)
-    return xyzi({n: table[n] for n in names}, vertices)
+    return xyzi({n: table[n] for n in names}, vertices, limits.extra_columns)

@@ -43,7 +43,9 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
                  max_detections: int | None = Query(None, ge=1, le=1000)):
     settings = state.settings
     started = time.perf_counter()
-    cloud = await read_cloud_request(request, DecodeLimits(point_dim, settings.max_points, settings.max_body_bytes))
+    extra = detector.metadata.point_columns[4:]  # what the model reads after x, y, z, intensity
+    cloud = await read_cloud_request(request, DecodeLimits(point_dim, settings.max_points, settings.max_body_bytes,
+                                                           extra))
     calib = None
     if cloud.calib is not None:
         try:
