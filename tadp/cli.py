@@ -91,7 +91,8 @@ def _info(args: argparse.Namespace) -> int:
         print(f"| {c.name} | {c.parameters:,} | {c.flops / 1e9:.2f} | {c.milliseconds:.1f} |")
     print(f"| total | {total_params:,} | {sum(c.flops for c in costs) / 1e9:.2f} | "
           f"{sum(c.milliseconds for c in costs):.1f} |")
-    print(f"sparse backbone on real neighbour pairs only: {sparse_pair_flops(model, points) / 1e9:.2f} GFLOP")
+    if model.backbone_3d is not None:  # PointPillars has no sparse convolutions
+        print(f"sparse backbone on real neighbour pairs only: {sparse_pair_flops(model, points) / 1e9:.2f} GFLOP")
     return 0
 
 
