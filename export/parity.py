@@ -209,6 +209,8 @@ def _compare_labels(got: np.ndarray, expected: np.ndarray, cls_probs: np.ndarray
     """Every anchor's label, where it is decided: an anchor whose two best class probabilities lie within
     ``tolerance`` of each other (in the reference) may take either class, since the probabilities themselves are
     only held to ``tolerance``. Every other anchor's label must be identical."""
+    if cls_probs.size != len(expected) * num_classes:  # not one probability per anchor and class (CenterPoint)
+        return StageResult("anchor_labels", False, tuple(expected.shape), note="integer values differ")
     per_anchor = cls_probs[0].transpose(1, 2, 0).reshape(len(expected), num_classes)
     differ = np.nonzero(got != expected)[0]
     top2 = np.sort(per_anchor[differ], axis=1)[:, -2:]

@@ -403,3 +403,13 @@ def test_service_serves_every_openpcdet_file(exported, kitti_dir, name):
     assert response.status_code == 200, response.text
     expected = Detector(onnx, threads=1).detect(frame)
     assert len(response.json()["boxes"]) == len(expected.array) > 0
+
+
+def test_parity_accepts_label_flips_only_at_class_ties():
+    from tadp.export.parity import _compare_labels
+
+    # [1, A * C, H, W] with A = 1, C = 3 over a 1 x 2 map: anchor 0 has two classes tied within 1e-6.
+    probs = np.array([[0.400000, 0.400001, 0.1], [0.2, 0.7, 0.1]], np.float32).T.reshape(1, 3, 1, 2)
+    expected = np.array([1, 1])
+    assert _compare_labels(np.array([0, 1]), expected, probs, 3, 1e-4).ok  # the tie may go either way
+    assert not _compare_labels(np.array([1, 0]), expected, probs, 3, 1e-4).ok  # a decided label may not
