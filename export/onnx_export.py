@@ -22,6 +22,7 @@ from tadp.models.build import describe_weights
 from tadp.runtime.contract import OUTPUTS
 
 from .adapters import PredictAdapter, StagesAdapter
+from .graph_passes import drop_index_casts, uniform_initializers_to_ops
 
 __all__ = ["ExportReport", "ExportError", "export_onnx", "file_sha256", "save_checked", "STANDARD_DOMAINS",
            "OPSET"]
@@ -98,32 +99,6 @@ def _simplify(model: onnx.ModelProto) -> tuple[onnx.ModelProto, str]:
 
     print(f"onnxsim could not simplify the graph ({reason}); using onnxslim")
     return onnxslim.slim(model), f"onnxslim {onnxslim.__version__} (onnxsim failed: {reason})"
-
-
-def _uniform_initializers_to_ops(model: onnx.ModelProto, min_elements: int = 4096) -> int:
-    """Replace large initializers holding one repeated value (the exporter folds ``torch.zeros(n)`` lookup grids
-    into the file) by ``ConstantOfShape`` nodes. Returns how many were replaced."""
-    from onnx import helper, numpy_helper
-
-    keep, nodes = [], []
-    for init in model.graph.initializer:
-        if int(np.prod(init.dims)) >= min_elements:
-            values = numpy_helper.to_array(init)
-            if values.size and np.all(values == values.flat[0]):
-                shape_name = f"{init.name}__shape"
-                nodes.append(helper.make_node("Constant", [], [shape_name], value=numpy_helper.from_array(
-                    np.array(values.shape, dtype=np.int64), shape_name)))
-                nodes.append(helper.make_node("ConstantOfShape", [shape_name], [init.name],
-                                              value=numpy_helper.from_array(values.flat[:1].copy(), "value")))
-                continue
-        keep.append(init)
-    if nodes:
-        del model.graph.initializer[:]
-        model.graph.initializer.extend(keep)
-        existing = list(model.graph.node)
-        del model.graph.node[:]
-        model.graph.node.extend(nodes + existing)
-    return len(nodes) // 2
 
 
 def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: int,
@@ -219,7 +194,8 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
     simplifier = "none"
     if simplify:
         onnx_model, simplifier = _simplify(onnx_model)
-    _uniform_initializers_to_ops(onnx_model)
+    uniform_initializers_to_ops(onnx_model)
+    drop_index_casts(onnx_model)
     # Name the dynamic output axes as the contract does (the exporter's are generated).
     for output in onnx_model.graph.output[:len(OUTPUTS)]:
         output.type.tensor_type.shape.dim[0].dim_param = "num_detections"

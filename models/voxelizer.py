@@ -7,6 +7,7 @@ import torch
 from torch import nn
 
 from .config import VoxelConfig
+from .ops.lookup import arange32, lookup, ones_uint8, scatter
 
 __all__ = ["Voxelizer", "PillarVoxelizer", "cell_thresholds"]
 
@@ -90,84 +91,87 @@ class Voxelizer(nn.Module):
     def max_voxels(self) -> int:
         return self.config.max_voxels_train if self.training else self.config.max_voxels_infer
 
-    def _cells(self, xyz: torch.Tensor) -> torch.Tensor:
-        """In-range points ``[N, 3]`` -> cells ``[N, 3]`` (x, y, z), int64: ``floor((p - low) / size)`` as IEEE
-        float32 division gives it (spconv's), clamped below the upper edge, decided by exact comparisons.
+    def _cells(self, xyz: list[torch.Tensor]) -> list[torch.Tensor]:
+        """In-range points' x, y, z columns ``[N]`` -> their cells ``[N]`` (int32) along x, y, z:
+        ``floor((p - low) / size)`` as IEEE float32 division gives it (spconv's), clamped below the upper edge,
+        decided by exact comparisons.
 
         The quotient is only a guess, one cell off at most however the runtime divides; each axis's guess is then
         set right against :func:`cell_thresholds`."""
-        guess = torch.floor((xyz - self.low) / self.size).long()
         axes = []
         for axis, table in enumerate((self.thresholds_x, self.thresholds_y, self.thresholds_z)):
             count = table.shape[0] - 1
-            c = torch.clamp(guess[:, axis], 0, count - 1)
-            p = xyz[:, axis]
-            c = c + (p >= table.index_select(0, c + 1)).long() - (p < table.index_select(0, c)).long()
+            p = xyz[axis]
+            guess = torch.floor((p - self.low[axis]) / self.size[axis]).int()
+            c = torch.clamp(guess, 0, count - 1)
+            c = c + (p >= lookup(table, c + 1)).int() - (p < lookup(table, c)).int()
             axes.append(torch.clamp(c, 0, count - 1))
-        return torch.stack(axes, dim=1)
+        return axes
 
     def _check(self, points: torch.Tensor) -> torch.Tensor:
         c = self.num_features
         if points.ndim != 2 or points.shape[1] < c:
             raise ValueError(f"points must be [N, {c}] (x, y, z, reflectance{', ...' if c > 4 else ''}), "
                              f"got {tuple(points.shape)}")
-        return points[:, :c]
+        return points if points.shape[1] == c else points[:, :c]
 
     def _gather_points(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The points each voxel keeps, as spconv's generator keeps them.
 
         Returns:
             padded (Tensor[N' + 1, C]): the in-range points followed by one zero row.
-            picks (Tensor[P, V + 1], int64): row of ``padded`` of the k-th kept point of each voxel (``N'``, the
+            picks (Tensor[P, V + 1], int32): row of ``padded`` of the k-th kept point of each voxel (``N'``, the
                 zero row, past a voxel's count; column ``V`` collects the points of voxels past the cap).
             coords (Tensor[V, 3], int32): voxel cell ``(z, y, x)``.
         """
         points = self._check(points)
-        xyz = points[:, :3]
-        # Per axis on [N] columns (not .all() over [N, 3], which exports as a Cast and a ReduceMin).
-        # NaN compares false: dropped here.
-        inside = torch.isfinite(points[:, 3])
-        for column in range(4, points.shape[1]):
-            inside = inside & torch.isfinite(points[:, column])
+        # Per column (one Split; not .all() over [N, 3], which exports as a Cast and a ReduceMin, nor a strided
+        # Slice per use). NaN compares false: dropped here.
+        columns = points.unbind(1)
+        inside = torch.isfinite(columns[3])
+        for column in columns[4:]:
+            inside = inside & torch.isfinite(column)
         for axis in range(3):
-            inside = inside & (xyz[:, axis] >= self.low[axis]) & (xyz[:, axis] < self.high[axis])
-        points = points.index_select(0, torch.nonzero(inside).squeeze(1))
+            inside = inside & (columns[axis] >= self.low[axis]) & (columns[axis] < self.high[axis])
+        kept = torch.nonzero(inside).squeeze(1)
+        points = points.index_select(0, kept)
         num_points = points.shape[0]
-        cell = self._cells(points[:, :3])
+        cell_x, cell_y, cell_z = self._cells([lookup(columns[axis], kept) for axis in range(3)])
         size_x, size_y, size_z = self.config.grid_size
 
         # Compact ids of the occupied bird's-eye columns (a 1600 x 1408 table is small; the 90M-cell 3-D grid is not).
-        column = cell[:, 1] * size_x + cell[:, 0]
-        occupied = torch.zeros(size_x * size_y, dtype=torch.uint8, device=points.device)
-        occupied = occupied.index_put((column,), torch.ones_like(column, dtype=torch.uint8))
+        # Int32 tables and lookups throughout (``ops.lookup``: several times faster in onnxruntime than int64).
+        device = points.device
+        column = cell_y * size_x + cell_x
+        occupied = scatter(torch.zeros(size_x * size_y, dtype=torch.uint8, device=device), column,
+                           ones_uint8(column))
         columns = torch.nonzero(occupied).squeeze(1)
-        column_id = torch.zeros(size_x * size_y, dtype=torch.long, device=points.device)
-        column_id = column_id.index_put((columns,), torch.arange(columns.shape[0], device=points.device))
-        slot = column_id.index_select(0, column) * size_z + cell[:, 2]  # one slot per (column, z) voxel
+        column_id = scatter(torch.zeros(size_x * size_y, dtype=torch.int32, device=device), columns,
+                            arange32(0, columns.shape[0], device))
+        slot = lookup(column_id, column) * size_z + cell_z  # one slot per (column, z) voxel
 
-        order = torch.arange(num_points, device=points.device)
-        first = torch.full((columns.shape[0] * size_z,), num_points, dtype=torch.long, device=points.device)
-        first = first.scatter_reduce(0, slot, order, reduce="amin")
+        order = arange32(0, num_points, device)
+        first = torch.full((columns.shape[0] * size_z,), num_points, dtype=torch.int32, device=device)
+        first = scatter(first, slot, order, reduce="amin")
         # A point is its voxel's first exactly when it is the minimum of its slot; NonZero then lists the voxels
         # in order of first appearance.
-        first_points = torch.nonzero(first.index_select(0, slot) == order).squeeze(1)[: self.max_voxels]
+        first_points = torch.nonzero(lookup(first, slot) == order).squeeze(1)[: self.max_voxels].int()
         num_voxels = first_points.shape[0]
         dropped = num_voxels  # id of a spare voxel that collects points of voxels past the cap
         voxel_of_slot = torch.full_like(first, dropped)
-        voxel_of_slot = voxel_of_slot.index_put((slot.index_select(0, first_points),),
-                                                torch.arange(num_voxels, device=points.device))
-        voxel_of_point = voxel_of_slot.index_select(0, slot)
+        voxel_of_slot = scatter(voxel_of_slot, lookup(slot, first_points), arange32(0, num_voxels, device))
+        voxel_of_point = lookup(voxel_of_slot, slot)
 
         padded = torch.cat([points, points.new_zeros(1, points.shape[1])], dim=0)
         picks = []
-        taken = torch.zeros(num_points, dtype=torch.bool, device=points.device)
+        taken = torch.zeros(num_points, dtype=torch.bool, device=device)
         for _ in range(self.config.max_points_per_voxel):
             candidate = torch.where(taken, num_points, order)
-            pick = torch.full((num_voxels + 1,), num_points, dtype=torch.long, device=points.device)
-            pick = pick.scatter_reduce(0, voxel_of_point, candidate, reduce="amin")
+            pick = torch.full((num_voxels + 1,), num_points, dtype=torch.int32, device=device)
+            pick = scatter(pick, voxel_of_point, candidate, reduce="amin")
             picks.append(pick)
-            taken = taken | (pick.index_select(0, voxel_of_point) == order)
-        coords = cell.index_select(0, first_points).flip(1).int()
+            taken = taken | (lookup(pick, voxel_of_point) == order)
+        coords = torch.stack([lookup(cell, first_points) for cell in (cell_z, cell_y, cell_x)], dim=1)
         return padded, torch.stack(picks), coords
 
     def forward(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

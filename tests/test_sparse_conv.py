@@ -61,6 +61,8 @@ LAYERS = [
     ("SparseConv3d", dict(kernel_size=(3, 1, 1), stride=(2, 1, 1), padding=0)),  # OpenPCDet's conv_out
     ("SparseConv3d", dict(kernel_size=3, stride=1, padding=0)),
     ("SparseConv3d", dict(kernel_size=(2, 3, 2), stride=(1, 2, 3), padding=(1, 0, 1), dilation=(2, 1, 1))),
+    # taps further apart than the stride and wider than two strides: 3 candidate outputs per axis
+    ("SparseConv3d", dict(kernel_size=(3, 5, 3), stride=(2, 3, 2), padding=(2, 2, 0), dilation=(2, 2, 1))),
 ]
 
 

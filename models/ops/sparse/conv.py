@@ -22,7 +22,7 @@ def gather_gemm(features: torch.Tensor, neighbors: torch.Tensor, weight: torch.T
 
     Args:
         features (Tensor[N, Cin]): input rows.
-        neighbors (Tensor[M, K], int64): input row per output and tap; ``N`` reads a zero row.
+        neighbors (Tensor[M, K], int32 or int64): input row per output and tap; ``N`` reads a zero row.
         weight (Tensor[Cout, kz, ky, kx, Cin]): spconv 2.x layout, ``kz * ky * kx == K``.
         bias (Tensor[Cout] | None).
 

@@ -20,6 +20,10 @@ Two constructions carry everything:
   B x D x H x W would be 12M cells at KITTI's second level.)
 
 Coordinates are kept non-negative before any ``//`` or ``%`` (the exporter's integer-division pitfalls).
+
+Every table, key and map is int32 (grids and site counts stay far below 2**31), read and written through
+``ops.lookup``: onnxruntime's int32 arithmetic and GatherElements run several times faster than their int64 and
+Gather forms.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
+from ..lookup import arange32, lookup, ones_uint8, scatter
 
 __all__ = [
     "ConvGeometry",
@@ -94,7 +100,7 @@ class IndexMap:
     Attributes:
         out_indices (Tensor[M, 4], int32): output sites ``(batch, z, y, x)``.
         out_spatial_shape (list[int]): output grid ``(D, H, W)``.
-        neighbors (Tensor[M, K], int64): input row feeding output ``m`` through tap ``k``; ``N`` (the number of
+        neighbors (Tensor[M, K], int32): input row feeding output ``m`` through tap ``k``; ``N`` (the number of
             input rows) where there is none, so a gather from the features padded with one zero row reads zero.
             Taps run z-outer, x-inner, as spconv's weight ``[Cout, kz, ky, kx, Cin]``.
         in_indices (Tensor[N, 4], int32) and in_spatial_shape: the input sites, kept for the inverse convolution.
@@ -118,10 +124,10 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp], int64): compact column id (1..C) of each cell of the padded
+        column_of_cell (Tensor[B * Hp * Wp], int32): compact column id (1..C) of each cell of the padded
             bird's-eye grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros,
             one memset, rather than zeros plus a fill value, a second pass over the grid).
-        row_of_column_z (Tensor[(C + 1) * Dp], int64): row of site (column, padded z); ``N`` where none.
+        row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
         low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
     """
 
@@ -149,19 +155,19 @@ def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size
     ``low`` / ``high`` cells per axis (z, y, x)."""
     padded = tuple(n + lo + hi for n, lo, hi in zip(spatial_shape, low, high))
     depth, height, width = padded
-    idx = indices.long()
+    idx = indices.int()
+    device = idx.device
     num_sites = idx.shape[0]
     cell = (idx[:, 0] * height + idx[:, 2] + low[1]) * width + idx[:, 3] + low[2]
     num_cells = batch_size * height * width
-    occupied = torch.zeros(num_cells, dtype=torch.uint8, device=idx.device)
-    occupied = occupied.index_put((cell,), torch.ones_like(cell, dtype=torch.uint8))
+    occupied = scatter(torch.zeros(num_cells, dtype=torch.uint8, device=device), cell, ones_uint8(cell))
     columns = torch.nonzero(occupied).squeeze(1)  # occupied cells, sorted
     num_columns = columns.shape[0]
-    column_of_cell = torch.zeros(num_cells, dtype=torch.long, device=idx.device)
-    column_of_cell = column_of_cell.index_put((columns,), torch.arange(1, num_columns + 1, device=idx.device))
-    slot = column_of_cell.index_select(0, cell) * depth + idx[:, 1] + low[0]
-    row_of_column_z = torch.full(((num_columns + 1) * depth,), num_sites, dtype=torch.long, device=idx.device)
-    row_of_column_z = row_of_column_z.index_put((slot,), torch.arange(num_sites, device=idx.device))
+    column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=device), columns,
+                              arange32(1, num_columns, device))
+    slot = lookup(column_of_cell, cell) * depth + idx[:, 1] + low[0]
+    row_of_column_z = torch.full(((num_columns + 1) * depth,), num_sites, dtype=torch.int32, device=device)
+    row_of_column_z = scatter(row_of_column_z, slot, arange32(0, num_sites, device))
     return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high))
 
 
@@ -183,24 +189,24 @@ def site_table(tables: list[SiteTable] | None, indices: torch.Tensor, spatial_sh
 
 
 def gather_neighbors(table: SiteTable, sites: torch.Tensor, base_shift: Triple, taps: tuple) -> torch.Tensor:
-    """Rows ``[M, K]`` of the sites at ``sites[:, 1:] + base_shift + (tz, ty, tx)`` for every tap combination
-    (z-outer, x-inner); ``N`` where absent. The table's margins must cover every offset.
+    """Rows ``[M, K]`` (int32) of the sites at ``sites[:, 1:] + base_shift + (tz, ty, tx)`` for every tap
+    combination (z-outer, x-inner); ``N`` where absent. The table's margins must cover every offset.
 
     Separable: the column lookup depends on (ty, tx) only and is one gather of ``base cell + constant``; the z
-    offset is added to the column's row slot last."""
-    tz, ty, tx = (torch.tensor(t, dtype=torch.long, device=sites.device) for t in taps)
+    offset is added to the column's row slot last. Built tap-major (``[taps, M]``) and transposed once at the
+    end: onnxruntime broadcasts over a long inner axis about 10x faster than over a short one."""
+    tz, ty, tx = (torch.tensor(t, dtype=torch.int32, device=sites.device) for t in taps)
     depth, height, width = table.padded
-    s = sites.long()
+    s = sites.int()
     y0 = s[:, 2] + (base_shift[1] + table.low[1])
     x0 = s[:, 3] + (base_shift[2] + table.low[2])
     cell0 = (s[:, 0] * height + y0) * width + x0  # [M]
     yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
     num = s.shape[0]
-    columns = table.column_of_cell.index_select(0, (cell0[:, None] + yx_offsets).reshape(-1))
+    columns = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
     z0 = s[:, 1] + (base_shift[0] + table.low[0])
-    plane = len(taps[1]) * len(taps[2])
-    slots = (columns.reshape(num, 1, plane) * depth + z0[:, None, None]) + tz[None, :, None]  # [M, kz, ky * kx]
-    return table.row_of_column_z.index_select(0, slots.reshape(-1)).reshape(num, len(taps[0]) * plane)
+    slots = (columns * depth + z0[None, :])[None] + tz[:, None, None]  # [kz, ky * kx, M]
+    return lookup(table.row_of_column_z, slots).reshape(len(taps[0]) * len(yx_offsets), num).t()
 
 
 def _taps(geometry: ConvGeometry) -> tuple:
@@ -220,45 +226,68 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
 
 def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size: int,
                   out_shape: list[int]) -> tuple[torch.Tensor, SiteTable]:
-    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[N, k]``, and their site
-    table with a margin of one cell on every side (what a following 3x3x3 convolution needs)."""
+    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[c, N]`` (int32), and their site
+    table with a margin of one cell on every side (what a following 3x3x3 convolution needs). Candidates are
+    combined with the site axis last, as in :func:`gather_neighbors`."""
     (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
     depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
     device = qz.device
     # Stage 1: candidate columns (b, y, x), in padded coordinates; invalid pairs land in one spare cell.
     num_cells = batch_size * height * width
-    cell = (batch[:, None, None] * height + qy[:, :, None] + 1) * width + qx[:, None, :] + 1  # [N, ky, kx]
-    valid_yx = (vy[:, :, None] & vx[:, None, :]).long()
-    cell = cell * valid_yx + num_cells * (1 - valid_yx)
-    occupied = torch.zeros(num_cells + 1, dtype=torch.uint8, device=device)
-    occupied = occupied.index_put((cell.reshape(-1),), torch.ones_like(cell.reshape(-1), dtype=torch.uint8))
+    cell = (batch[None, None, :] * height + qy[:, None, :] + 1) * width + qx[None, :, :] + 1  # [cy, cx, N]
+    valid_yx = vy[:, None, :] & vx[None, :, :]
+    cell = torch.where(valid_yx, cell, num_cells)
+    occupied = scatter(torch.zeros(num_cells + 1, dtype=torch.uint8, device=device), cell, ones_uint8(cell))
     columns = torch.nonzero(occupied[:num_cells]).squeeze(1)  # sorted by (b, y, x)
     num_columns = columns.shape[0]
-    column_of_cell = torch.zeros(num_cells + 1, dtype=torch.long, device=device)  # 0: the empty column
-    column_of_cell = column_of_cell.index_put((columns,), torch.arange(1, num_columns + 1, device=device))
+    column_of_cell = scatter(torch.zeros(num_cells + 1, dtype=torch.int32, device=device), columns,
+                              arange32(1, num_columns, device))  # 0: the empty column
     # Stage 2: candidate (column, z) slots of the valid triples; invalid ones in one spare slot.
-    column = column_of_cell.index_select(0, cell.reshape(-1)).reshape(cell.shape)  # [N, ky, kx]
+    column = lookup(column_of_cell, cell)  # [cy, cx, N]
     num_slots = (num_columns + 1) * depth
-    slot = (column * depth)[:, None] + (qz + 1)[:, :, None, None]  # [N, kz, ky, kx]
-    valid = (vz[:, :, None, None] & (valid_yx > 0)[:, None]).long()
-    slot = (slot * valid + num_slots * (1 - valid)).reshape(-1)
-    taken = torch.zeros(num_slots + 1, dtype=torch.uint8, device=device)
-    taken = taken.index_put((slot,), torch.ones_like(slot, dtype=torch.uint8))
-    out_slots = torch.nonzero(taken[:num_slots]).squeeze(1)  # sorted by (column, z)
+    slot = (column * depth)[None] + (qz + 1)[:, None, None, :]  # [cz, cy, cx, N]
+    valid = vz[:, None, None, :] & valid_yx[None]
+    slot = torch.where(valid, slot, num_slots)
+    taken = scatter(torch.zeros(num_slots + 1, dtype=torch.uint8, device=device), slot, ones_uint8(slot))
+    out_slots = torch.nonzero(taken[:num_slots]).squeeze(1).int()  # sorted by (column, z)
     num_out = out_slots.shape[0]
     out_column = out_slots // depth
     z = out_slots - out_column * depth - 1
-    flat = columns.index_select(0, out_column - 1)  # columns are >= 1 here
+    flat = lookup(columns.int(), out_column - 1)  # columns are >= 1 here
     x = flat - (flat // width) * width - 1
     rest = flat // width
     y = rest - (rest // height) * height - 1
     b = rest // height
-    out_indices = torch.stack([b, z, y, x], dim=1).int()
-    row_of_column_z = torch.full((num_slots,), num_out, dtype=torch.long, device=device)
-    row_of_column_z = row_of_column_z.index_put((out_slots,), torch.arange(num_out, device=device))
+    out_indices = torch.stack([b, z, y, x], dim=1)
+    row_of_column_z = torch.full((num_slots,), num_out, dtype=torch.int32, device=device)
+    row_of_column_z = scatter(row_of_column_z, out_slots, arange32(0, num_out, device))
     table = SiteTable(column_of_cell[:num_cells], row_of_column_z, (1, 1, 1), (depth, height, width), batch_size,
                       (1, 1, 1))
     return out_indices, table
+
+
+def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple[int, ...],
+                     out_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Output positions ``[c, N]`` (int32) along one axis that input ``coord [N]`` can reach, and which are real.
+
+    Output ``o`` reads ``i`` when ``t = i + p - o * s`` is one of the taps. Those ``o`` lie in
+    ``((i + p - t_max) / s, (i + p) / s]``, so ``c = t_max // s + 1`` candidates ``(i + p) // s - j`` cover them:
+    2 for a stride-2 kernel of 3, where trying every tap would give 3 (and 27 instead of 8 per site over the
+    three axes, which the output-site selection then has to combine)."""
+    tap_set, reach = set(taps), taps[-1]
+    count = reach // stride + 1
+    shifted = coord + padding  # >= 0: coordinates and padding are non-negative
+    top = shifted // stride
+    quotient = top[None, :] - torch.arange(count, dtype=torch.int32, device=coord.device)[:, None]  # [c, N]
+    tap = shifted[None, :] - quotient * stride  # in [0, reach + stride)
+    if tap_set == set(range(reach + 1)):  # every offset up to the reach is a tap (no dilation)
+        is_tap = tap <= reach
+    else:
+        is_tap = torch.zeros_like(tap, dtype=torch.bool)
+        for t in taps:
+            is_tap = is_tap | (tap == t)
+    valid = is_tap & (quotient >= 0) & (quotient < out_size)
+    return quotient.clamp(min=0), valid
 
 
 def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
@@ -267,18 +296,15 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
     are every ``o`` with at least one active input in its window, exactly spconv's set. Candidates are
-    computed per axis (``[N, k]`` each) and combined only in the two selection stages of :func:`_output_sites`.
+    computed per axis (``[c, N]`` each) and combined only in the two selection stages of :func:`_output_sites`.
     """
-    idx = indices.long()
+    idx = indices.int()
     out_shape = geometry.output_shape(spatial_shape)
     taps = _taps(geometry)
     per_axis_key, per_axis_valid = [], []
     for axis in range(3):
-        t = torch.tensor(taps[axis], dtype=torch.long, device=idx.device)
-        numerator = idx[:, axis + 1, None] + geometry.padding[axis] - t[None, :]  # [N, k]
-        clamped = torch.clamp(numerator, min=0)
-        quotient = clamped // geometry.stride[axis]
-        valid = (numerator >= 0) & (quotient * geometry.stride[axis] == clamped) & (quotient < out_shape[axis])
+        quotient, valid = _axis_candidates(idx[:, axis + 1], geometry.stride[axis], geometry.padding[axis],
+                                           taps[axis], out_shape[axis])
         per_axis_key.append(quotient)
         per_axis_valid.append(valid)
     out_indices, out_table = _output_sites(per_axis_key, per_axis_valid, idx[:, 0], batch_size, out_shape)
@@ -288,7 +314,7 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high)
-    base = out_indices.long() * torch.tensor([1, *geometry.stride], device=idx.device)
+    base = out_indices * torch.tensor([1, *geometry.stride], dtype=torch.int32, device=idx.device)
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
                     out_table=out_table)
@@ -306,11 +332,11 @@ def inverse_index_map(forward: IndexMap) -> IndexMap:
     neighbors = forward.neighbors
     num_out, volume = neighbors.shape
     num_in = forward.in_indices.shape[0]
-    tap = torch.arange(volume, device=neighbors.device)
-    slot = (neighbors * volume + tap).reshape(-1)  # missing inputs (row N) land in a spare last row
-    source = torch.arange(num_out, device=neighbors.device)[:, None].expand(num_out, volume).reshape(-1)
-    transposed = torch.zeros((num_in + 1) * volume, dtype=torch.long, device=neighbors.device) + num_out
-    transposed = transposed.index_put((slot,), source)
+    tap = arange32(0, volume, neighbors.device)
+    slot = neighbors * volume + tap  # missing inputs (row N) land in a spare last row
+    source = arange32(0, num_out, neighbors.device)[:, None].expand(num_out, volume)
+    transposed = torch.full(((num_in + 1) * volume,), num_out, dtype=torch.int32, device=neighbors.device)
+    transposed = scatter(transposed, slot, source)
     inverse = transposed.view(num_in + 1, volume)[:num_in]
     return IndexMap(forward.in_indices, list(forward.in_spatial_shape), inverse, forward.out_indices,
                     list(forward.out_spatial_shape), forward.geometry, subm=False)

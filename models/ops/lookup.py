@@ -1,0 +1,39 @@
+"""1-D integer tables read and written by index, in the form onnxruntime runs fastest.
+
+Lookups are ``torch.gather`` (ONNX GatherElements), writes ``Tensor.scatter`` (ScatterElements), tables int32.
+Measured in onnxruntime 1.32, 2 threads, 2M random lookups: GatherElements on an int32 table 3.3 ms, Gather
+(``index_select``) 10.6 ms on int32 and 41.7 ms on int64; int32 Add / Mul run about 3.5x faster than int64. torch
+indexes with int64 only, so these helpers widen the index with ``.long()``; the exporter drops those Casts again
+(``tadp.export.graph_passes.drop_index_casts``), since ONNX's gathers and ScatterElements take int32 indices.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["lookup", "scatter", "arange32", "ones_uint8"]
+
+
+def lookup(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``table[index]`` for a 1-D ``table``; the result has the shape of ``index``."""
+    return table.gather(0, index.reshape(-1).long()).reshape(index.shape)
+
+
+def scatter(table: torch.Tensor, index: torch.Tensor, values: torch.Tensor, reduce: str | None = None) -> torch.Tensor:
+    """``table`` with ``table[index] = values`` (1-D; ``index`` and ``values`` of one shape). Without ``reduce``,
+    indices must be unique except where they all write one value or land in a spare entry that is dropped (ONNX
+    leaves the winner undefined); ``reduce="amin"`` keeps the smallest."""
+    index, values = index.reshape(-1).long(), values.reshape(-1)
+    if reduce is None:
+        return table.scatter(0, index, values)
+    return table.scatter_reduce(0, index, values, reduce=reduce)
+
+
+def arange32(start: int, count, device) -> torch.Tensor:
+    """``start, start + 1, ..., start + count - 1`` as int32 (``count`` may be a traced size)."""
+    return torch.arange(start, start + count, dtype=torch.int32, device=device)
+
+
+def ones_uint8(like: torch.Tensor) -> torch.Tensor:
+    """One ``uint8`` 1 per element of ``like``, flat (the value an occupancy grid is marked with)."""
+    return torch.ones(like.numel(), dtype=torch.uint8, device=like.device)
