@@ -8,7 +8,7 @@ no sort, no Unique, no searchsorted, no data-dependent Python control flow.
 Two constructions carry everything:
 
 * a **site table** answers "which row holds site (b, z, y, x)?" with two gathers: a dense per-column table over
-  the bird's-eye grid (B x H x W cells, a few MB even at 1600 x 1408) gives a compact column id, and a
+  the bird's-eye grid (B x H x W cells, a few MB even at 1600 x 1408) gives a column id, and a
   ``[columns + 1, D]`` table gives the row. A full-resolution dense table (B x D x H x W, 92M cells for KITTI)
   would cost ~100 ms of memset alone; the column tables cost a few. Both are padded by the convolution's reach,
   so a neighbour lookup is ``base + constant offset`` with no bounds checks, and the column gather is done once
@@ -124,9 +124,10 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp], int32): compact column id (1..C) of each cell of the padded
-            bird's-eye grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros,
-            one memset, rather than zeros plus a fill value, a second pass over the grid).
+        column_of_cell (Tensor[B * Hp * Wp], int32): column id (1..C) of each cell of the padded bird's-eye
+            grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
+            rather than zeros plus a fill value, a second pass over the grid). Ids need not be compact: an input
+            level's table names a column by one of its sites (C = N), an output level's by rank.
         row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
         low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
     """
@@ -152,7 +153,11 @@ def kernel_offsets(kernel_size: Triple) -> torch.Tensor:
 def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
                      low: Triple = (0, 0, 0), high: Triple = (0, 0, 0)) -> SiteTable:
     """The lookup table of the sites ``indices [N, 4]`` (int32, unique) in a ``(D, H, W)`` grid, padded by
-    ``low`` / ``high`` cells per axis (z, y, x)."""
+    ``low`` / ``high`` cells per axis (z, y, x).
+
+    A column is named by one of its sites (the last one, by a scatter-max of ``row + 1``) rather than by its rank
+    among the occupied columns: no NonZero over the bird's-eye grid (2.3M cells at KITTI's full resolution) and
+    no second scatter, for a row table of ``(N + 1) * Dp`` entries instead of ``(C + 1) * Dp``."""
     padded = tuple(n + lo + hi for n, lo, hi in zip(spatial_shape, low, high))
     depth, height, width = padded
     idx = indices.int()
@@ -160,13 +165,10 @@ def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size
     num_sites = idx.shape[0]
     cell = (idx[:, 0] * height + idx[:, 2] + low[1]) * width + idx[:, 3] + low[2]
     num_cells = batch_size * height * width
-    occupied = scatter(torch.zeros(num_cells, dtype=torch.uint8, device=device), cell, ones_uint8(cell))
-    columns = torch.nonzero(occupied).squeeze(1)  # occupied cells, sorted
-    num_columns = columns.shape[0]
-    column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=device), columns,
-                              arange32(1, num_columns, device))
+    column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=device), cell,
+                             arange32(1, num_sites, device), reduce="amax")
     slot = lookup(column_of_cell, cell) * depth + idx[:, 1] + low[0]
-    row_of_column_z = torch.full(((num_columns + 1) * depth,), num_sites, dtype=torch.int32, device=device)
+    row_of_column_z = torch.full(((num_sites + 1) * depth,), num_sites, dtype=torch.int32, device=device)
     row_of_column_z = scatter(row_of_column_z, slot, arange32(0, num_sites, device))
     return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high))
 
