@@ -284,6 +284,12 @@ def _detect(args: argparse.Namespace) -> int:
     return main(args)
 
 
+def _detect_batch(args: argparse.Namespace) -> int:
+    from tadp.cli_batch import main
+
+    return main(args)
+
+
 def _eval(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
@@ -526,6 +532,28 @@ def build_parser() -> argparse.ArgumentParser:
     detect.add_argument("--calib", default=None, help="a KITTI calib file, or a folder of them named as the inputs")
     detect.add_argument("--png", default=None, help="draw a bird's-eye picture of each cloud here")
     detect.set_defaults(run=_detect)
+
+    batch = commands.add_parser(
+        "detect-batch", help="detect every cloud of a folder: JSON and KITTI labels per file, resumable, in parallel",
+        description="Writes OUT/json/<stem>.json (and OUT/label_2/<stem>.txt with a calibration) per cloud, "
+                    "OUT/errors.jsonl and OUT/summary.json. Clouds already done are skipped; a failing cloud is "
+                    "recorded and the rest go on (exit code 1 if any failed).")
+    batch.add_argument("input_dir", help=f"folder of clouds ({suffixes})")
+    batch.add_argument("--out", required=True, help="output folder (also the job's state, for resuming)")
+    batch.add_argument("--onnx", default=DEFAULT_ONNX)
+    batch.add_argument("--workers", type=int, default=1, help="processes, each with its own session")
+    batch.add_argument("--threads", type=int, default=None, help="threads per worker (default: cores / workers)")
+    batch.add_argument("--runtime", choices=("onnxruntime", "openvino"), default="onnxruntime")
+    batch.add_argument("--precision", choices=("f32", "bf16"), default="f32")
+    batch.add_argument("--calib", default=None,
+                       help="folder of KITTI calib files named as the clouds (default: INPUT_DIR/../calib if present)")
+    batch.add_argument("--no-labels", action="store_true", help="JSON only, even where a calib folder is found")
+    batch.add_argument("--overwrite", action="store_true", help="detect clouds already done again")
+    batch.add_argument("--point-dim", type=int, default=4, help=".bin files: float32 values per point")
+    batch.add_argument("--score-threshold", type=float, default=None)
+    batch.add_argument("--nms-iou", type=float, default=None)
+    batch.add_argument("--max-detections", type=int, default=None)
+    batch.set_defaults(run=_detect_batch)
 
     evaluate = commands.add_parser("eval", help="KITTI AP11 / AP40 (bbox, bev, 3d, aos) of prediction label files")
     evaluate.add_argument("--gt", required=True, help="folder with label_2/ (or the label files themselves)")

@@ -1,0 +1,53 @@
+"""``tadp detect-batch``: a folder of clouds to one JSON (and KITTI label file) each, resumable, over a local
+process pool (:mod:`tadp.runtime.batch`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from functools import partial
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def main(args) -> int:
+    from tadp.runtime.batch import BatchOptions, detect_batch
+
+    if not Path(args.onnx).exists():
+        raise SystemExit(f"tadp detect-batch: {args.onnx} does not exist; run `make export` or pass --onnx")
+    if not Path(args.input_dir).is_dir():
+        raise SystemExit(f"tadp detect-batch: {args.input_dir} is not a folder")
+    workers = args.workers
+    threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
+    calib = args.calib
+    if calib is None and not args.no_labels:
+        beside = Path(args.input_dir).resolve().parent / "calib"  # KITTI's layout: velodyne/ beside calib/
+        calib = str(beside) if beside.is_dir() else None
+    options = BatchOptions(model_path=str(args.onnx), threads=threads, runtime=args.runtime,
+                           precision=args.precision, point_dim=args.point_dim,
+                           calib_dir=None if args.no_labels else calib, score_threshold=args.score_threshold,
+                           nms_iou=args.nms_iou, max_detections=args.max_detections)
+    try:  # refuse a bad model here, in one line, not once per worker
+        from tadp.runtime.detector import Detector
+
+        Detector(options.model_path, threads=1, runtime=options.runtime, precision=options.precision)
+    except Exception as error:  # the contract's, onnxruntime's and OpenVINO's own errors alike
+        first_line = (str(error).strip().splitlines() or [""])[0][:300]
+        raise SystemExit(f"tadp detect-batch: cannot load {args.onnx} ({type(error).__name__}: {first_line})") \
+            from None
+    progress = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        progress = partial(tqdm, desc="detect-batch", unit="cloud")
+    try:
+        summary = detect_batch(args.input_dir, args.out, options, workers=workers, overwrite=args.overwrite,
+                               progress=progress)
+    except (NotADirectoryError, ValueError) as error:
+        raise SystemExit(f"tadp detect-batch: {error}") from None
+    report = summary.as_dict()
+    report["labels"] = options.calib_dir is not None
+    print(json.dumps(report, indent=1))
+    return 1 if summary.failed else 0
