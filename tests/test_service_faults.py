@@ -161,3 +161,73 @@ def test_a_detector_that_fails_inside_a_request_is_a_500_and_the_next_request_wo
         assert errors_counted(client, "internal") == 1
         ok = client.post("/detect", content=CLOUD.tobytes(), headers={"Content-Type": "application/octet-stream"})
         assert ok.status_code == 200
+
+
+def _metric(base: str, name: str) -> float:
+    import httpx
+
+    for line in httpx.get(base + "/metrics", timeout=5).text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"no metric {name}")
+
+
+def test_sigterm_lets_the_request_in_flight_finish_then_refuses_and_exits(shipped_onnx, kitti_dir):
+    """A real ``tadp serve``: SIGTERM while a detection runs. That request gets its 200 with the same boxes as
+    before, a new connection is refused, and the process exits within the grace period."""
+    import signal
+    import socket
+    import threading
+    import time
+
+    import httpx
+
+    from tadp.bench.load import wait_until_ready
+    from support import load_frame
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(__import__("os").environ, TADP_MODEL_PATH=str(shipped_onnx[0]), TADP_PORT=str(port),
+               TADP_THREADS="1", TADP_GRACEFUL_SHUTDOWN_S="60", TADP_LOG="warning")
+    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        assert wait_until_ready(base), process.stdout.read1().decode()[-2000:]
+        frame = load_frame(kitti_dir, "000005")
+        # Eight jittered copies of a full sweep: ~1M points, long enough a request to be caught in flight.
+        rng = np.random.default_rng(0)
+        cloud = np.concatenate([frame + rng.normal(0, 0.01, frame.shape).astype(np.float32) * [1, 1, 1, 0]
+                                for _ in range(8)]).astype(np.float32)
+        octet = {"Content-Type": "application/octet-stream"}
+        with httpx.Client(timeout=120) as c:
+            expected = c.post(base + "/detect", content=cloud.tobytes(), headers=octet)
+        assert expected.status_code == 200
+        answers = []
+
+        def client():
+            with httpx.Client(timeout=120) as c:
+                answers.append(c.post(base + "/detect", content=cloud.tobytes(), headers=octet))
+
+        thread = threading.Thread(target=client)
+        thread.start()
+        deadline = time.time() + 30
+        while _metric(base, "tadp_in_flight") < 1:
+            assert time.time() < deadline, "the request never started"
+            time.sleep(0.01)
+        stopped_at = time.time()
+        process.send_signal(signal.SIGTERM)
+        time.sleep(0.3)
+        with pytest.raises(httpx.TransportError):  # no new connection is served once stopping
+            httpx.get(base + "/healthz", timeout=5)
+        thread.join(timeout=120)
+        assert len(answers) == 1 and answers[0].status_code == 200
+        assert answers[0].json()["boxes"] == expected.json()["boxes"]
+        # uvicorn re-raises the signal once it has shut down, so the exit status is the SIGTERM's own
+        assert process.wait(timeout=60) in (0, -signal.SIGTERM)
+        assert time.time() - stopped_at < 60
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
