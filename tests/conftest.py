@@ -53,7 +53,7 @@ def pytest_terminal_summary(terminalreporter):
     from support import FUZZ_REPORT
 
     if FUZZ_REPORT:
-        terminalreporter.section("decoder fuzzing (hypothesis examples per case)")
+        terminalreporter.section("fuzzing (hypothesis examples per case, by outcome)")
         for case, counts in FUZZ_REPORT.items():
-            terminalreporter.write_line(f"{case}: {sum(counts.values())} examples, {counts['decoded']} decoded, "
-                                        f"{counts['refused']} refused")
+            outcomes = ", ".join(f"{v} {k}" for k, v in counts.items())
+            terminalreporter.write_line(f"{case}: {sum(counts.values())} examples ({outcomes})")

@@ -1,0 +1,59 @@
+"""Schema-driven fuzzing of the HTTP API (schemathesis): every operation of the app's own OpenAPI document, every
+documented request media type, with generated bodies, parameters and headers. Property: no 5xx, and every
+response (status, content type, body) is one the document declares. ``TADP_API_FUZZ_EXAMPLES`` sets the
+budget per operation (default 200); derandomized, so CI explores the same requests each time, and the counts
+appear in pytest's summary."""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+
+import pytest
+import schemathesis
+from schemathesis import checks
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, given, settings
+
+from tadp.service.app import create_app
+from tadp.service.settings import Settings
+from support import FUZZ_REPORT
+
+BUDGET = int(os.environ.get("TADP_API_FUZZ_EXAMPLES", "200"))
+
+
+@pytest.fixture(scope="module")
+def api_schema(shipped_onnx):
+    settings_ = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=1 << 20, max_points=50_000)
+    app = create_app(settings_)
+    with TestClient(app):  # runs the lifespan: the session is loaded and warmed before any generated request
+        yield schemathesis.openapi.from_asgi("/openapi.json", app)
+
+
+# The properties: no 5xx, and status, content type, headers and body as the document declares them. Left out:
+# schemathesis's positive-data acceptance, since the body's schema (bytes of a media type) admits any bytes and
+# only a well-formed cloud is accepted; a refusal must be one of the documented 4xx, which is checked.
+CHECKS = [checks.not_a_server_error, checks.status_code_conformance, checks.content_type_conformance,
+          checks.response_headers_conformance, checks.response_schema_conformance]
+FUZZ = settings(max_examples=BUDGET, deadline=None, derandomize=True, database=None,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+
+
+def test_every_operation_answers_as_documented(api_schema):
+    operations = [result.ok() for result in api_schema.get_all_operations()]
+    assert {(op.method.upper(), op.path) for op in operations} >= {("POST", "/detect"), ("GET", "/healthz")}
+    for operation in operations:
+        statuses: Counter = Counter()
+
+        @FUZZ
+        @given(case=operation.as_strategy())
+        def check(case):
+            response = case.call()
+            statuses[f"HTTP {response.status_code}"] += 1
+            assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:300])
+            case.validate_response(response, checks=CHECKS)
+
+        check()
+        FUZZ_REPORT[f"API {operation.method.upper()} {operation.path}"] = statuses
+        if len(operation.body) or any(True for _ in operation.iter_parameters()):  # else one request is all
+            assert sum(statuses.values()) >= min(BUDGET, 10), statuses  # the budget really ran
