@@ -22,6 +22,7 @@ from tadp.models.ops import sparse as sp
 from tadp.models.ops.deform_conv import DeformConv2d
 from tadp.models.sparse_backbone import sparse_shape
 
+from .gemm_forms import time_forms
 from .timing import median_ms
 
 # The paper's KITTI car grid (1408 x 1600 x 40 voxels), taken from its preset.
@@ -66,7 +67,7 @@ def main(args: argparse.Namespace) -> int:
         "SparseConv3d 16->32 s2": (sp.SparseConv3d(16, 32, 3, stride=2, padding=1), "SparseConv3d",
                                    dict(stride=2, padding=1)),
     }
-    rows = []
+    rows, forms = [], {}
     with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
         for name, (layer, spconv_name, kwargs) in layers.items():
             layer.eval()
@@ -88,6 +89,9 @@ def main(args: argparse.Namespace) -> int:
             t_spconv = _time_spconv(layer, spconv_name, kwargs, features, indices, args.repeat)
             flops = 2.0 * int((index_map.neighbors < len(sites)).sum()) * layer.in_channels * layer.out_channels
             rows.append((name, len(index_map.out_indices), t_map, t_gemm, t_torch, t_ort, t_spconv, flops))
+            weight = layer.weight.detach().permute(1, 2, 3, 4, 0).reshape(-1, layer.in_channels, layer.out_channels)
+            forms[name] = pool.submit(time_forms, features.numpy(), index_map.neighbors.numpy(), weight.numpy(),
+                                      args.threads, args.repeat).result()
 
         torch.set_num_threads(args.threads)
         dcn = DeformConv2d(64, 64, 3, padding=1).eval()
@@ -110,6 +114,13 @@ def main(args: argparse.Namespace) -> int:
               f"{t_spconv:.1f} | {flops / 1e9:.2f} |")
     print(f"| DeformConv2d 64->64 3x3 at 200x176 | - | - | - | {t_dcn:.1f} | {t_dcn_ort:.1f} | - | "
           f"{2 * 64 * 64 * 9 * 200 * 176 / 1e9:.2f} |")
+    print("\nThe arithmetic alone in onnxruntime (ms), given the map: the exported all-taps GEMM against per-tap "
+          "GEMMs over the real pairs (bench/gemm_forms.py)")
+    print("| layer | real pairs / all | all taps | per tap | max abs difference |")
+    print("|---|---|---|---|---|")
+    for name, f in forms.items():
+        print(f"| {name} | {f['real_pairs']} / {f['all_pairs']} ({f['real_pairs'] / max(f['all_pairs'], 1):.0%}) | "
+              f"{f['ms']['all taps']:.1f} | {f['ms']['per tap']:.1f} | {f['max_abs_diff']:.1e} |")
     return 0
 
 

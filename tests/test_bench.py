@@ -40,3 +40,30 @@ def test_quick_benchmark(kitti_dir):
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "int8 onnxruntime f32" in table
+
+
+def test_both_gemm_forms_compute_the_sparse_convolution():
+    """The per-tap form that bench-ops times against the exported one: both against a numpy loop."""
+    import numpy as np
+
+    from tadp.bench.gemm_forms import time_forms
+
+    rng = np.random.default_rng(0)
+    features = rng.standard_normal((50, 3)).astype(np.float32)
+    neighbors = rng.integers(0, 51, (40, 27)).astype(np.int32)  # 50 marks an absent neighbour
+    neighbors[5] = 50  # a site with no neighbour at all
+    weight = rng.standard_normal((27, 3, 4)).astype(np.float32)
+    report = time_forms(features, neighbors, weight, threads=1, repeat=1)
+    expected = np.zeros((40, 4))
+    for m in range(40):
+        for k in range(27):
+            if neighbors[m, k] < 50:
+                expected[m] += features[neighbors[m, k]] @ weight[k]
+    from tadp.bench.gemm_forms import all_taps_graph, per_tap_graph
+    from tadp.runtime.session import create_session
+
+    padded = np.concatenate([features, np.zeros((1, 3), np.float32)])
+    for model in (all_taps_graph(weight), per_tap_graph(weight, 50)):
+        out = create_session(model, 1).run(None, {"features": padded, "neighbors": neighbors})[0]
+        np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+    assert report["max_abs_diff"] < 1e-4 and report["real_pairs"] == int((neighbors < 50).sum())

@@ -99,9 +99,9 @@ def test_runtime_rejects_malformed_points(tiny_onnx):
     assert detector.detect(np.zeros((5, 6), np.float64)).num_points == 5  # extra columns dropped
 
 
-def _parity(kitti_dir, tmp_path, preset, checkpoint, robustness=True):
+def _parity(kitti_dir, tmp_path, preset, checkpoint, robustness=True, frames=FRAMES):
     model = build_model(preset, checkpoint)
-    clouds = {f: load_frame(kitti_dir, f) for f in FRAMES}
+    clouds = {f: load_frame(kitti_dir, f) for f in frames}
     if robustness:
         clouds |= robustness_clouds(clouds["000008"], np.random.default_rng(0))
     path = tmp_path / f"{preset}.onnx"
@@ -121,5 +121,6 @@ def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
 
 
 def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
-    # The same graph code as the shipped model at the paper's sizes; the odd clouds are covered above.
-    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False)
+    # The same graph code as the shipped model (all seven frames and the odd clouds above) at the paper's sizes:
+    # the camera-view frame, a typical full sweep and the one with the most voxels.
+    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False, frames=("000008", "000002", "000005"))
