@@ -92,14 +92,19 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
         profile = Path(s.end_profiling())
         events = json.loads(profile.read_text())
         profile.unlink()
+        # The first run is a warm-up (first allocations, kernel set-up): only the nodes of the runs after it count.
+        runs = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
+        timed_from = runs[1] if len(runs) > 1 else 0
         totals, unattributed = dict.fromkeys(STAGE_NAMES, 0.0), 0.0
         for event in events:
-            if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+            if (event.get("cat") == "Node" and event["name"].endswith("_kernel_time")
+                    and event["ts"] >= timed_from):
                 stage = stage_of_node.get(event["name"][: -len("_kernel_time")])
                 if stage is None:
                     unattributed += event["dur"] / 1e3
                 else:
                     totals[stage] += event["dur"] / 1e3
-        out["stage_ms"][name] = {k: v / (1 + repeat) for k, v in totals.items()}
-        out["unattributed_ms"][name] = unattributed / (1 + repeat)
+        timed_runs = max(len(runs) - 1, 1)
+        out["stage_ms"][name] = {k: v / timed_runs for k, v in totals.items()}
+        out["unattributed_ms"][name] = unattributed / timed_runs
     return out
