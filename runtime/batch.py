@@ -20,7 +20,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Any, Callable
 
 from tadp.core.cloud_formats import read_cloud, suffixes
 
@@ -131,11 +131,12 @@ def _run_in_pool(todo: list[Path], out_dir: Path, options: BatchOptions, workers
 
 
 def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptions, workers: int = 1,
-                 overwrite: bool = False, progress: Callable[[Iterable], Iterable] | None = None) -> BatchSummary:
+                 overwrite: bool = False, progress: Callable[..., Any] | None = None) -> BatchSummary:
     """Detect every cloud of ``input_dir`` (see :func:`cloud_files`) into ``out_dir``.
 
     ``workers``: processes, each with ``options.threads`` threads (1: in this process). ``overwrite``: detect
-    clouds already done again. ``progress``: wraps the per-cloud status stream (a ``tqdm`` partial, say)."""
+    clouds already done again. ``progress``: called with ``total=`` the clouds to detect, returns a bar with
+    ``update(n)`` and ``close()`` (``tqdm``, or a partial of it)."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     files = cloud_files(input_dir)
@@ -148,16 +149,15 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
     todo = [p for p in files if p not in done_before]
     errors: list[dict] = []
     counts = {"done": 0}
-    bar = progress(range(len(todo))) if progress is not None else None
-    bar_iter = iter(bar) if bar is not None else None
+    bar = progress(total=len(todo)) if progress is not None else None
 
     def on_status(status: dict) -> None:
         if status["ok"]:
             counts["done"] += 1
         else:
             errors.append({k: status[k] for k in ("file", "error", "message")})
-        if bar_iter is not None:
-            next(bar_iter, None)
+        if bar is not None:
+            bar.update(1)
 
     start = time.perf_counter()
     if todo:
@@ -167,7 +167,7 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
                 on_status(_detect_one(str(path), str(out), options))
         else:
             _run_in_pool(todo, out, options, workers, on_status)
-    if bar is not None and hasattr(bar, "close"):
+    if bar is not None:
         bar.close()
     seconds = time.perf_counter() - start
     errors.sort(key=lambda e: e["file"])

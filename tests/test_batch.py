@@ -111,3 +111,20 @@ def test_cli_exit_code_and_missing_calibration(shipped_onnx, cloud_dir, tmp_path
     broken = subprocess.run([sys.executable, "-m", "tadp.cli", "detect-batch", str(cloud_dir), "--out", str(out),
                              "--onnx", str(tmp_path / "broken.onnx")], capture_output=True, text=True, timeout=60)
     assert broken.returncode != 0 and "cannot load" in broken.stderr and len(broken.stderr.splitlines()) == 1
+
+
+def test_progress_bar_counts_every_cloud_detected(shipped_onnx, cloud_dir, tmp_path):
+    class Bar:
+        def __init__(self, total):
+            self.total, self.count, self.closed = total, 0, False
+
+        def update(self, n):
+            self.count += n
+
+        def close(self):
+            self.closed = True
+
+    bars = []
+    detect_batch(cloud_dir, tmp_path / "out", BatchOptions(str(shipped_onnx[0]), threads=1),
+                 progress=lambda total: bars.append(Bar(total)) or bars[-1])
+    assert [(b.total, b.count, b.closed) for b in bars] == [(4, 4, True)]  # failures advance it too
