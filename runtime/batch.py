@@ -1,5 +1,5 @@
 """Detection over a folder of point clouds: one JSON (and KITTI label file) per cloud, resumable, failures
-recorded, fanned out over a local process pool.
+recorded, fanned out over a local process pool or, when asked, Ray Data (:mod:`tadp.runtime.ray_batch`).
 
 The output folder is the job's state. A cloud is done when ``json/<stem>.json`` exists: it is written last and
 atomically (temp file, then rename), after the label file, so an interrupted job leaves no half-written result
@@ -24,7 +24,9 @@ from typing import Any, Callable
 
 from tadp.core.cloud_formats import read_cloud, suffixes
 
-__all__ = ["BatchOptions", "BatchSummary", "cloud_files", "detect_batch"]
+__all__ = ["BatchOptions", "BatchSummary", "cloud_files", "detect_batch", "ENGINES"]
+
+ENGINES = ("local", "ray")
 
 
 @dataclass(frozen=True)
@@ -49,12 +51,14 @@ class BatchOptions:
 @dataclass
 class BatchSummary:
     """Counts of one run: ``done`` detected now, ``skipped`` already done before, ``failed`` recorded in
-    ``errors.jsonl``; ``frames_per_second`` over the clouds detected in this run's wall time."""
+    ``errors.jsonl``; ``engine``: ``local`` or ``ray``; ``frames_per_second`` over the clouds detected in this
+    run's wall time."""
 
     files: int
     done: int
     skipped: int
     failed: int
+    engine: str
     workers: int
     threads_per_worker: int
     seconds: float
@@ -131,14 +135,19 @@ def _run_in_pool(todo: list[Path], out_dir: Path, options: BatchOptions, workers
 
 
 def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptions, workers: int = 1,
-                 overwrite: bool = False, progress: Callable[..., Any] | None = None) -> BatchSummary:
+                 overwrite: bool = False, progress: Callable[..., Any] | None = None, engine: str = "local",
+                 ray_address: str | None = None) -> BatchSummary:
     """Detect every cloud of ``input_dir`` (see :func:`cloud_files`) into ``out_dir``.
 
-    ``workers``: processes, each with ``options.threads`` threads (1: in this process). ``overwrite``: detect
+    ``workers``: processes, each with ``options.threads`` threads (1 with the local engine: in this process).
+    ``engine``: ``local`` (a process pool on this machine) or ``ray`` (Ray Data actors,
+    :mod:`tadp.runtime.ray_batch`; on the cluster at ``ray_address``, else a local one). ``overwrite``: detect
     clouds already done again. ``progress``: called with ``total=`` the clouds to detect, returns a bar with
     ``update(n)`` and ``close()`` (``tqdm``, or a partial of it)."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     files = cloud_files(input_dir)
     out = Path(out_dir)
     for sub in ("json", "label_2") if options.calib_dir is not None else ("json",):
@@ -161,7 +170,11 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
 
     start = time.perf_counter()
     if todo:
-        if workers == 1:
+        if engine == "ray":
+            from .ray_batch import run_on_ray
+
+            run_on_ray(todo, out, options, workers, on_status, address=ray_address)
+        elif workers == 1:
             _open_model(options)
             for path in todo:
                 on_status(_detect_one(str(path), str(out), options))
@@ -173,7 +186,8 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
     errors.sort(key=lambda e: e["file"])
     _write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
     summary = BatchSummary(files=len(files), done=counts["done"], skipped=len(done_before), failed=len(errors),
-                           workers=workers, threads_per_worker=options.threads, seconds=round(seconds, 3),
+                           engine=engine, workers=workers, threads_per_worker=options.threads,
+                           seconds=round(seconds, 3),
                            frames_per_second=round(counts["done"] / seconds, 3) if counts["done"] else 0.0,
                            errors=errors)
     _write_atomically(out / "summary.json", json.dumps(summary.as_dict(), indent=1))

@@ -9,6 +9,7 @@ A thin app: the onnxruntime session is created once in the lifespan (or handed i
 from __future__ import annotations
 
 from contextlib import asynccontextmanager
+from typing import Callable
 
 import numpy as np
 from fastapi import FastAPI
@@ -27,16 +28,20 @@ from .settings import Settings
 __all__ = ["create_app"]
 
 
-def create_app(settings: Settings | None = None, detector: Detector | None = None) -> FastAPI:
-    """The app. ``detector``: an already loaded model (else the lifespan loads ``settings.model_path``)."""
+def create_app(settings: Settings | None = None, detector: Detector | None = None,
+               open_detector: Callable[[], Detector] | None = None) -> FastAPI:
+    """The app. ``detector``: an already loaded model; else ``open_detector`` makes one in the lifespan (by
+    default it loads ``settings.model_path``; ``tadp serve --ray`` gives one that runs on Ray replicas)."""
     settings = settings or Settings()
     state = AppState(settings, Metrics())
 
+    def open_local() -> Detector:
+        return Detector(settings.model_path, threads=settings.threads, memory_arena=settings.memory_arena,
+                        runtime=settings.runtime, precision=settings.precision)
+
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        state.detector = detector or Detector(settings.model_path, threads=settings.threads,
-                                              memory_arena=settings.memory_arena, runtime=settings.runtime,
-                                              precision=settings.precision)
+        state.detector = detector or await run_in_threadpool(open_detector or open_local)
         await run_in_threadpool(state.detector.detect,  # warm-up
                                 np.zeros((100, state.detector.metadata.columns), np.float32))
         state.ready = True

@@ -8,7 +8,6 @@ from __future__ import annotations
 import time
 
 from fastapi import FastAPI, Request
-from starlette.routing import Match
 
 from .deps import AppState
 from .errors import error_response
@@ -19,11 +18,13 @@ EXEMPT = {"/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc",
 
 
 def route_label(app: FastAPI, request: Request) -> str:
-    for route in app.router.routes:
-        match, _ = route.matches(request.scope)
-        if match == Match.FULL:
-            return getattr(route, "path", "other")
-    return "other"
+    """The path template of the route that handled ``request`` (the router records it in the scope), or
+    "other". Asked after the call: FastAPI's nested routers do not say beforehand which route will match. A
+    request refused before routing (busy) is labelled by its path where that is a documented one."""
+    route = getattr(request.scope.get("route"), "path", None)
+    if route:
+        return route
+    return request.url.path if request.url.path in app.openapi()["paths"] else "other"
 
 
 def install_guard(app: FastAPI, state: AppState) -> None:
@@ -32,8 +33,7 @@ def install_guard(app: FastAPI, state: AppState) -> None:
     @app.middleware("http")
     async def guard(request: Request, call_next):
         start = time.perf_counter()
-        label = route_label(app, request)
-        if label in EXEMPT:
+        if request.url.path in EXEMPT:
             response = await call_next(request)
         elif state.in_flight >= settings.max_concurrency:
             metrics.errors.labels("busy").inc()
@@ -47,6 +47,7 @@ def install_guard(app: FastAPI, state: AppState) -> None:
             finally:
                 state.in_flight -= 1
                 metrics.in_flight.dec()
+        label = route_label(app, request)
         metrics.requests.labels(label, str(response.status_code)).inc()
         metrics.latency.labels(label).observe(time.perf_counter() - start)
         return response

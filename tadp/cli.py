@@ -371,6 +371,9 @@ def _serve(args: argparse.Namespace) -> int:
         message = str(error) if isinstance(error, _Refusal) else "invalid setting: " + " ".join(str(error).split())
         print(f"tadp serve: {message}", file=sys.stderr)
         return 2
+    if args.ray:  # the file was checked here; the replicas open their own copies
+        del detector
+        return _serve_on_ray(args, settings)
     import uvicorn
 
     from tadp.service.app import create_app
@@ -379,6 +382,34 @@ def _serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=level.upper(), format="%(levelname)s %(name)s: %(message)s")
     uvicorn.run(create_app(settings, detector), host=settings.host, port=settings.port,
                 timeout_graceful_shutdown=settings.graceful_shutdown_s, log_level=level)
+    return 0
+
+
+def _serve_on_ray(args: argparse.Namespace, settings) -> int:
+    try:
+        from tadp.service.ray_serve import ClusterTooSmall, ScaleOut, serve_on_ray
+    except ImportError as error:
+        print(f"tadp serve: --ray needs Ray Serve: pip install 'tadp[ray]' ({error})", file=sys.stderr)
+        return 2
+    try:
+        scale = ScaleOut(replicas=args.replicas, min_replicas=args.min_replicas, max_replicas=args.max_replicas)
+    except ValueError as error:
+        print(f"tadp serve: {error}", file=sys.stderr)
+        return 2
+
+    def ready(url: str) -> None:
+        count = (f"{scale.min_replicas}-{scale.max_replicas} (autoscaling)" if scale.autoscaling
+                 else str(scale.replicas))
+        print(f"tadp serve: {count} model replicas x {settings.threads} thread(s) on Ray, at {url}", file=sys.stderr,
+              flush=True)
+
+    try:
+        serve_on_ray(settings, scale, address=args.address, debug=args.debug, on_ready=ready)
+    except (ClusterTooSmall, ConnectionError) as error:
+        if args.debug:
+            raise
+        print(f"tadp serve: {error}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -541,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("input_dir", help=f"folder of clouds ({suffixes})")
     batch.add_argument("--out", required=True, help="output folder (also the job's state, for resuming)")
     batch.add_argument("--onnx", default=DEFAULT_ONNX)
-    batch.add_argument("--workers", type=int, default=1, help="processes, each with its own session")
+    batch.add_argument("--workers", type=int, default=1,
+                       help="processes (or Ray actors with --ray), each with its own session")
     batch.add_argument("--threads", type=int, default=None, help="threads per worker (default: cores / workers)")
     batch.add_argument("--runtime", choices=("onnxruntime", "openvino"), default="onnxruntime")
     batch.add_argument("--precision", choices=("f32", "bf16"), default="f32")
@@ -553,6 +585,11 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--score-threshold", type=float, default=None)
     batch.add_argument("--nms-iou", type=float, default=None)
     batch.add_argument("--max-detections", type=int, default=None)
+    batch.add_argument("--ray", action="store_true",
+                       help="fan out with Ray Data (the optional extra: pip install 'tadp[ray]')")
+    batch.add_argument("--address", default=None,
+                       help="with --ray: an existing cluster (auto, HOST:6379, ray://HOST:10001); default: a local "
+                       "one. The folders must be visible to every node")
     batch.set_defaults(run=_detect_batch)
 
     evaluate = commands.add_parser("eval", help="KITTI AP11 / AP40 (bbox, bev, 3d, aos) of prediction label files")
@@ -572,6 +609,14 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--precision", choices=("f32", "bf16"), default=None,
                        help="default f32; bf16 (AMX) with --runtime openvino")
     serve.add_argument("--debug", action="store_true", help="debug logging, and a traceback for start-up faults")
+    scale = serve.add_argument_group("scale-out on Ray Serve (the optional extra: pip install 'tadp[ray]')")
+    scale.add_argument("--ray", action="store_true",
+                       help="serve from Ray Serve replicas, each with its own session of --threads threads")
+    scale.add_argument("--replicas", type=int, default=2, help="model replicas (default 2)")
+    scale.add_argument("--min-replicas", type=int, default=None, help="autoscale from this many (with --max-replicas)")
+    scale.add_argument("--max-replicas", type=int, default=None, help="autoscale up to this many")
+    scale.add_argument("--address", default=None,
+                       help="an existing Ray cluster (auto, HOST:6379 or ray://HOST:10001); default: a local one")
     serve.set_defaults(run=_serve)
 
     bench = commands.add_parser("bench", help="onnxruntime vs PyTorch vs spconv, per stage, on the real frames")

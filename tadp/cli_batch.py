@@ -1,5 +1,5 @@
 """``tadp detect-batch``: a folder of clouds to one JSON (and KITTI label file) each, resumable, over a local
-process pool (:mod:`tadp.runtime.batch`)."""
+process pool or Ray Data (:mod:`tadp.runtime.batch`)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,13 @@ def main(args) -> int:
         raise SystemExit(f"tadp detect-batch: {args.onnx} does not exist; run `make export` or pass --onnx")
     if not Path(args.input_dir).is_dir():
         raise SystemExit(f"tadp detect-batch: {args.input_dir} is not a folder")
+    if args.address and not args.ray:
+        raise SystemExit("tadp detect-batch: --address needs --ray")
+    if args.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError as error:
+            raise SystemExit(f"tadp detect-batch: --ray needs Ray Data: pip install 'tadp[ray]' ({error})") from None
     workers = args.workers
     threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
     calib = args.calib
@@ -44,7 +51,7 @@ def main(args) -> int:
         progress = partial(tqdm, desc="detect-batch", unit="cloud")
     try:
         summary = detect_batch(args.input_dir, args.out, options, workers=workers, overwrite=args.overwrite,
-                               progress=progress)
+                               progress=progress, engine="ray" if args.ray else "local", ray_address=args.address)
     except (NotADirectoryError, ValueError) as error:
         raise SystemExit(f"tadp detect-batch: {error}") from None
     report = summary.as_dict()

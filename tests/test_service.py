@@ -76,6 +76,29 @@ def test_health_ready_model_metrics_and_openapi(client):
     assert "tadp_requests_total" in metrics and "tadp_request_seconds" in metrics
 
 
+def test_metrics_are_labelled_by_route_and_the_concurrency_limit_spares_health(shipped_onnx, frame):
+    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_concurrency=2)
+    with TestClient(create_app(settings)) as c:
+        state = c.app.state.tadp
+        assert c.post("/detect", content=frame[:2000].tobytes(), headers=OCTET).status_code == 200
+        assert c.post("/detect", content=b"x", headers={"Content-Type": "text/plain"}).status_code == 415
+        assert c.get("/nowhere").status_code == 404
+        state.in_flight = 2  # as if two detections were running
+        busy = c.post("/detect", content=frame[:2000].tobytes(), headers=OCTET)
+        assert_error(busy, 503, "busy")
+        assert busy.headers["retry-after"] == "1"
+        assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
+        state.in_flight = 0
+        lines = {line.rsplit(" ", 1)[0]: float(line.rsplit(" ", 1)[1])
+                 for line in c.get("/metrics").text.splitlines() if line.startswith("tadp_requests_total")}
+    assert lines == {'tadp_requests_total{path="/detect",status="200"}': 1.0,
+                     'tadp_requests_total{path="/detect",status="415"}': 1.0,
+                     'tadp_requests_total{path="/detect",status="503"}': 1.0,
+                     'tadp_requests_total{path="other",status="404"}': 1.0,
+                     'tadp_requests_total{path="/healthz",status="200"}': 1.0,
+                     'tadp_requests_total{path="/readyz",status="200"}': 1.0}
+
+
 def test_every_format_gives_the_same_boxes(client, frame):
     reference = still_serving(client, frame)
     assert reference["num_points"] == len(frame) and set(reference["timing_ms"]) == {"decode", "inference", "nms"}
