@@ -4,8 +4,8 @@ Two Ray Serve deployments make one application:
 
 - ``tadp-model``: :class:`ModelReplica`, each replica its own onnxruntime (or OpenVINO) session with
   ``threads`` intra-op threads and as many Ray CPUs reserved. A fixed count (``replicas``) or autoscaling
-  bounds (``min_replicas`` .. ``max_replicas``). One request at a time per replica: more would only share its
-  threads, so the rest wait in Serve's queue for the first free replica.
+  bounds (``min_replicas`` .. ``max_replicas``). One detection at a time per replica (more would only share
+  its threads), with one more request waiting in the replica; the rest wait in Serve's queue.
 - ``tadp-http``: the very app of :func:`tadp.service.app.create_app` (routes, body formats, limits, errors,
   metrics, API key), built in the replica with a :class:`RemoteDetector` in place of the local one, so a client
   cannot tell the two services apart. It decodes bodies and holds no model, so it reserves no CPU.
@@ -44,6 +44,9 @@ __all__ = ["ScaleOut", "ModelReplica", "RemoteDetector", "HttpIngress", "build_a
 APP_NAME = "tadp"
 MODEL_DEPLOYMENT = "tadp-model"
 HTTP_DEPLOYMENT = "tadp-http"
+# One running, one waiting inside the replica: with a single slot, Serve's router finds every replica full
+# and backs off before retrying, which left the replicas idle between requests (2.9 against 3.9 requests/s).
+REQUESTS_PER_REPLICA = 2
 
 
 @dataclass(frozen=True)
@@ -104,6 +107,7 @@ class ModelReplica:
         self.detector = Detector(path, threads=config.threads, memory_arena=config.memory_arena,
                                  runtime=config.runtime, precision=config.precision)
         self.detector.detect(np.zeros((100, self.detector.metadata.columns), np.float32))  # warm-up before ready
+        self._one_at_a_time = asyncio.Lock()
 
     def describe(self) -> dict:
         """What the HTTP app needs to answer like a local detector, and which process this replica is."""
@@ -114,8 +118,10 @@ class ModelReplica:
 
     async def detect(self, points: np.ndarray, score_threshold: float | None, nms_iou: float | None,
                      max_detections: int | None) -> DetectionResult:
-        # In a thread, so the replica still answers Serve's health checks during a long cloud.
-        return await asyncio.to_thread(self.detector.detect, points, score_threshold, nms_iou, max_detections)
+        # In a thread, so the replica still answers Serve's health checks during a long cloud; one at a time, so
+        # the next request waits here, ready to start, rather than in the router's back-off.
+        async with self._one_at_a_time:
+            return await asyncio.to_thread(self.detector.detect, points, score_threshold, nms_iou, max_detections)
 
 
 class _RemoteModel:
@@ -200,7 +206,7 @@ def build_application(settings: Settings, scale: ScaleOut):
     model = path.read_bytes()
     config = settings.model_dump()
     model_deployment = serve.deployment(
-        ModelReplica, name=MODEL_DEPLOYMENT, max_ongoing_requests=1,
+        ModelReplica, name=MODEL_DEPLOYMENT, max_ongoing_requests=REQUESTS_PER_REPLICA,
         ray_actor_options={"num_cpus": settings.threads},
         graceful_shutdown_timeout_s=settings.graceful_shutdown_s, **scale.deployment_options())
     http_deployment = serve.deployment(
