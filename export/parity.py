@@ -301,10 +301,14 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
         for cloud_name, points in clouds.items():
             points = np.ascontiguousarray(points, dtype=np.float32)
             result = CloudResult(cloud_name, len(points))
+            ref = None
             if stages is not None:
                 got = stages.run(points)[len(OUTPUTS):]
                 with torch.no_grad():
-                    expected = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))][len(OUTPUTS):]
+                    every = [t.numpy() for t in StagesAdapter(model)(torch.from_numpy(points))]
+                # The adapter leads with SingleStageDetector.predict's own outputs (same modules, same order:
+                # tests/test_export.py pins them equal), so the model runs once per cloud, not twice.
+                ref, expected = every[:len(OUTPUTS)], every[len(OUTPUTS):]
                 by_name = dict(zip(names, expected))
                 for name, g, e in zip(names, got, expected):
                     compared = _compare(name, g, e, stage_tolerance)
@@ -315,8 +319,9 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
             # The production file against SingleStageDetector.predict: the same boxes, matched one to one (near-equal
             # scores may swap places), before NMS and after it.
             prod = [np.asarray(x) for x in production.run(points)[:len(OUTPUTS)]]
-            with torch.no_grad():
-                ref = [t.numpy() for t in model.predict(torch.from_numpy(points))]
+            if ref is None:
+                with torch.no_grad():
+                    ref = [t.numpy() for t in model.predict(torch.from_numpy(points))]
             *_, matched, note = _match_boxes(*ref, *prod, gate=gate)
             result.stages.append(StageResult("boxes before NMS", matched, (len(ref[0]),), note=note))
             keep_t = grouped_nms(ref[0], ref[1], ref[2], meta.nms_iou, meta.max_detections, meta.nms_groups)

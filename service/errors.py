@@ -14,7 +14,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .metrics import Metrics
 
-__all__ = ["ApiError", "ClientGone", "error_response", "install_error_handlers", "CLIENT_CLOSED_REQUEST"]
+__all__ = ["ApiError", "ClientGone", "error_response", "internal_error", "install_error_handlers",
+           "CLIENT_CLOSED_REQUEST"]
 
 log = logging.getLogger("tadp.service")
 # nginx's status for "the client closed the connection before the answer": nobody reads the response.
@@ -59,7 +60,17 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
         return error_response(exc.status_code, "http_error", str(exc.detail))
 
     @app.exception_handler(Exception)
-    async def unexpected(request: Request, exc: Exception):  # never leak paths or traces
-        metrics.errors.labels("internal").inc()
-        log.error("internal error on %s: %s: %s", request.url.path, type(exc).__name__, exc)
-        return error_response(500, "internal", "internal error")
+    async def unexpected(request: Request, exc: Exception):  # the last resort: see internal_error
+        return internal_error(request, exc, metrics)
+
+
+def internal_error(request: Request, exc: Exception, metrics: Metrics) -> JSONResponse:
+    """The 500 of an unexpected failure: counted, logged in one line, never a path or a trace in the body.
+
+    The guard middleware answers with it for any route, so the exception stops there. Left to Starlette's
+    outermost handler it would be re-raised after the response, and uvicorn would then drop the connection: a
+    keep-alive client's next request would fail with a reset."""
+    metrics.errors.labels("internal").inc()
+    log.error("internal error on %s: %s: %s", request.url.path, type(exc).__name__,
+              (str(exc).strip().splitlines() or [""])[0][:500])
+    return error_response(500, "internal", "internal error")

@@ -1,7 +1,8 @@
 """Concurrency limit and request metrics, around every request.
 
 Metric labels are the matched route's path template (a new route is labelled by its own path, unknown
-paths as "other"); health, readiness, metrics and the docs are exempt from the concurrency limit."""
+paths as "other"); health, readiness, metrics and the docs are exempt from the concurrency limit. An
+unexpected failure in any route is answered here as the JSON 500 ``internal``."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import time
 from fastapi import FastAPI, Request
 
 from .deps import AppState
-from .errors import error_response
+from .errors import error_response, internal_error
 
 __all__ = ["install_guard", "EXEMPT"]
 
@@ -30,11 +31,17 @@ def route_label(app: FastAPI, request: Request) -> str:
 def install_guard(app: FastAPI, state: AppState) -> None:
     metrics, settings = state.metrics, state.settings
 
+    async def answer(request: Request, call_next):
+        try:
+            return await call_next(request)
+        except Exception as exc:  # answered here, so the connection stays usable (see internal_error)
+            return internal_error(request, exc, metrics)
+
     @app.middleware("http")
     async def guard(request: Request, call_next):
         start = time.perf_counter()
         if request.url.path in EXEMPT:
-            response = await call_next(request)
+            response = await answer(request, call_next)
         elif state.in_flight >= settings.max_concurrency:
             metrics.errors.labels("busy").inc()
             response = error_response(503, "busy", f"{settings.max_concurrency} requests in progress; retry shortly",
@@ -43,7 +50,7 @@ def install_guard(app: FastAPI, state: AppState) -> None:
             state.in_flight += 1
             metrics.in_flight.inc()
             try:
-                response = await call_next(request)
+                response = await answer(request, call_next)
             finally:
                 state.in_flight -= 1
                 metrics.in_flight.dec()

@@ -225,8 +225,9 @@ def serve_on_ray(settings: Settings, scale: ScaleOut, address: str | None = None
                  on_ready=None) -> None:
     """Deploy the application and serve until SIGTERM or SIGINT, then drain and remove it.
 
-    ``address``: an existing cluster (``ray://host:10001``, ``host:6379`` or ``auto``); None starts a local one
-    on this machine, shut down on exit. ``on_ready``: called with the URL once every replica is up.
+    ``address``: an existing cluster (``ray://host:10001``, ``host:6379`` or ``auto``); None starts a new local
+    one on this machine (even where another runs), shut down on exit. ``on_ready``: called with the URL once
+    every replica is up.
     Raises:
         ClusterTooSmall: the cluster cannot fit ``scale.fewest`` replicas of ``settings.threads`` CPUs.
         ConnectionError: ``address`` is not reachable (Ray's own error)."""
@@ -235,7 +236,7 @@ def serve_on_ray(settings: Settings, scale: ScaleOut, address: str | None = None
 
     import ray
 
-    ray.init(address=address, include_dashboard=False, log_to_driver=debug,
+    ray.init(address=address or "local", include_dashboard=False, log_to_driver=debug,
              logging_level="DEBUG" if debug else "WARNING")
     try:
         cpus = ray.cluster_resources().get("CPU", 0)

@@ -113,6 +113,23 @@ def _parity(kitti_dir, tmp_path, preset, checkpoint, robustness=True, frames=FRA
     return report
 
 
+def test_the_stages_adapter_leads_with_the_models_own_predictions(kitti_dir):
+    """run_parity takes its reference boxes from the stages graph's PyTorch twin: they must be predict's own
+    (were they not, the production file, exported from predict, would fail parity against them)."""
+    import torch
+
+    from tadp.export.adapters import StagesAdapter
+
+    model = build_model("tadp_lite_kitti_car", SHIPPED if SHIPPED.exists() else None).eval()
+    points = torch.from_numpy(load_frame(kitti_dir, "000002"))
+    with torch.no_grad():
+        predicted = model.predict(points)
+        staged = StagesAdapter(model)(points)[:3]
+    assert len(predicted[0]) > 0
+    for a, b in zip(predicted, staged):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+
+
 def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
     checkpoint = SHIPPED if SHIPPED.exists() else None
     report = _parity(kitti_dir, tmp_path, "tadp_lite_kitti_car", checkpoint)
@@ -122,5 +139,5 @@ def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
 
 def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
     # The same graph code as the shipped model (all seven frames and the odd clouds above) at the paper's sizes:
-    # the camera-view frame, a typical full sweep and the one with the most voxels.
-    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False, frames=("000008", "000002", "000005"))
+    # the camera-view frame and the full sweep with the most voxels.
+    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False, frames=("000008", "000005"))

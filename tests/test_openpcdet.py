@@ -17,6 +17,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from tadp.cli import main as cli_main
+from tadp.core.kitti import Calibration, fov_mask
 from tadp.export.parity import robustness_clouds, run_parity
 from tadp.models.build import CheckpointError, load_checkpoint
 from tadp.models.config import PillarVFEConfig, SparseBackboneConfig
@@ -226,8 +227,10 @@ def exported(tmp_path_factory):
 def test_exported_file_passes_parity_on_real_frames(exported, kitti_dir, name):
     onnx, checkpoint = exported[name]
     frame = load_frame(kitti_dir, "000002")  # export traced a generated scan
-    if name in CENTERPOINT_CONFIGS:
+    if name in CENTERPOINT_CONFIGS:  # 360-degree models: the whole sweep, with a time column
         frame = with_time(frame, 2)
+    else:  # OpenPCDet's KITTI models read the camera's field of view only (FOV_POINTS_ONLY in kitti_dataset.yaml)
+        frame = frame[fov_mask(frame, Calibration.from_file(kitti_dir / "calib" / "000002.txt"))]
     stress = robustness_clouds(frame, np.random.default_rng(0))
     clouds = {"000002": frame} | {k: stress[k] for k in ("empty", "one point", "NaN and Inf values")}
     report = run_parity(onnx, clouds, checkpoint=checkpoint, threads=2)

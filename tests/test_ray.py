@@ -1,6 +1,6 @@
-"""Scale-out on Ray (the optional ``ray`` extra; CI installs it): ``tadp serve --ray`` on a local cluster bound
-to 127.0.0.1, against the single-process app, with a model replica killed under load; ``detect-batch`` on Ray
-Data against the local pool."""
+"""Scale-out on Ray (the optional ``ray`` extra; CI installs it): ``tadp serve --ray`` on a cluster started with
+``ray start`` bound to 127.0.0.1, against the single-process app, with a model replica killed under load;
+``detect-batch`` on Ray Data (its own local cluster) against the local pool."""
 
 from __future__ import annotations
 
@@ -53,15 +53,33 @@ def replica_pids() -> set[int]:
 
 
 @pytest.fixture(scope="module")
-def ray_service(shipped_onnx):
-    """``tadp serve --ray --replicas 2 --threads 1`` as a real process, and its base URL; stopped by SIGTERM."""
+def ray_cluster():
+    """An existing Ray cluster, as an operator starts one (``ray start --head``), bound to 127.0.0.1; its
+    address. Stopped at the end of the module."""
+    port = _free_port()
+    env = dict(os.environ)
+    ray_cli = str(Path(sys.executable).with_name("ray"))
+    subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                    "--num-cpus", str(os.cpu_count()), "--include-dashboard", "false", "--disable-usage-stats"],
+                   env=env, check=True, capture_output=True, timeout=180)
+    try:
+        yield f"127.0.0.1:{port}", env
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=180)
+
+
+@pytest.fixture(scope="module")
+def ray_service(shipped_onnx, ray_cluster):
+    """``tadp serve --ray --replicas 2 --threads 1 --address CLUSTER`` as a real process, its base URL and the
+    process; stopped by SIGTERM."""
     from tadp.bench.load import wait_until_ready
 
+    address, cluster_env = ray_cluster
     port = _free_port()
-    env = dict(os.environ, **LIMITS, TADP_GRACEFUL_SHUTDOWN_S="20")
+    env = dict(cluster_env, **LIMITS, TADP_GRACEFUL_SHUTDOWN_S="20")
     process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", "--ray", "--replicas", "2",
-                                "--onnx", str(shipped_onnx[0]), "--port", str(port)], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                "--address", address, "--onnx", str(shipped_onnx[0]), "--port", str(port)],
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     base = f"http://127.0.0.1:{port}"
     try:
         assert wait_until_ready(base, timeout_s=240), process.stderr.read() if process.poll() is not None else ""
@@ -211,19 +229,29 @@ def test_a_killed_replica_is_replaced_and_only_its_requests_in_flight_fail(ray_s
     print(f"replica {victim} killed under load: {len(outcomes)} requests answered, {len(failures)} retried")
 
 
-def test_sigterm_drains_and_stops_the_ray_service(ray_service):
+def test_sigterm_removes_the_service_and_leaves_the_existing_cluster_running(ray_service, ray_cluster):
     import httpx
 
     base, process = ray_service
     assert httpx.get(base + "/readyz", timeout=10).status_code == 200
     process.send_signal(signal.SIGTERM)
     assert process.wait(timeout=90) == 0
-    assert not replica_pids(), "replicas outlived the service"
-    with pytest.raises(httpx.TransportError):
-        httpx.get(base + "/healthz", timeout=5)
+    deadline = time.time() + 30
+    while replica_pids():
+        assert time.time() < deadline, "replicas outlived the service"
+        time.sleep(0.5)
+    with pytest.raises(httpx.HTTPError):  # the application is gone (the cluster's proxy may still answer 404)
+        r = httpx.get(base + "/healthz", timeout=5)
+        r.raise_for_status()
+    address, env = ray_cluster
+    status = subprocess.run([str(Path(sys.executable).with_name("ray")), "status", "--address", address], env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert status.returncode == 0, status.stderr[-2000:]  # someone else's cluster stays up
 
 
 def test_serve_ray_refuses_more_replicas_than_the_cluster_has_cpus(shipped_onnx):
+    """Without --address, a new local cluster of this machine's CPUs (not the one running beside it), started
+    and stopped by the command itself."""
     out = subprocess.run([sys.executable, "-m", "tadp.cli", "serve", "--ray", "--replicas", str(os.cpu_count() + 1),
                           "--threads", "1", "--onnx", str(shipped_onnx[0]), "--port", str(_free_port())],
                          capture_output=True, text=True, timeout=180)
@@ -255,8 +283,9 @@ def test_detect_batch_on_ray_data_equals_the_local_pool(shipped_onnx, kitti_dir,
     options = BatchOptions(model_path=str(shipped_onnx[0]), threads=1, calib_dir=str(kitti_dir / "calib"))
     options_json = BatchOptions(model_path=str(shipped_onnx[0]), threads=1)
     local = detect_batch(clouds, tmp_path / "local", options_json, workers=1)
-    # The KITTI calibrations exist for the three frames only: the broken cloud fails for its bytes first.
+    # The first run starts (and stops) its own local cluster; the later ones use the session opened here.
     on_ray = detect_batch(clouds, tmp_path / "ray", options, workers=2, engine="ray")
+    assert not ray.is_initialized()
     assert (on_ray.engine, on_ray.files, on_ray.done, on_ray.failed) == ("ray", 4, 3, 1)
     assert on_ray.errors[0]["error"] == "CloudFormatError" and on_ray.errors[0]["file"].endswith("broken.bin")
     for frame in ("000002", "000005", "000008"):
@@ -267,8 +296,13 @@ def test_detect_batch_on_ray_data_equals_the_local_pool(shipped_onnx, kitti_dir,
     assert local.done == 3
     # Resumable: only the deleted result is detected again, the failure retried.
     (tmp_path / "ray" / "json" / "000005.json").unlink()
-    again = detect_batch(clouds, tmp_path / "ray", options, workers=1, engine="ray")
-    assert (again.done, again.skipped, again.failed) == (1, 2, 1)
-    with pytest.raises(ValueError, match="reserve"):
-        detect_batch(clouds, tmp_path / "ray", options, workers=(os.cpu_count() or 1) + 1, engine="ray",
-                     overwrite=True)
+    ray.init(address="local", include_dashboard=False, log_to_driver=False)
+    try:
+        again = detect_batch(clouds, tmp_path / "ray", options, workers=1, engine="ray")
+        assert (again.done, again.skipped, again.failed) == (1, 2, 1)
+        with pytest.raises(ValueError, match="reserve"):
+            detect_batch(clouds, tmp_path / "ray", options, workers=(os.cpu_count() or 1) + 1, engine="ray",
+                         overwrite=True)
+        assert ray.is_initialized()  # the caller's session is left open
+    finally:
+        ray.shutdown()

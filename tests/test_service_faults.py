@@ -231,3 +231,118 @@ def test_sigterm_lets_the_request_in_flight_finish_then_refuses_and_exits(shippe
         if process.poll() is None:
             process.kill()
             process.wait(timeout=30)
+
+
+def _trap_model(shipped: str, path) -> None:
+    """A file with the contract and the shipped model's metadata whose graph fails inside onnxruntime for a
+    cloud of a point count that is not a multiple of 25 (a Reshape to rows of 25 values), and answers no boxes
+    otherwise: a real onnxruntime failure on demand, in a real server."""
+    meta = {p.key: p.value for p in onnx.load(shipped, load_external_data=False).metadata_props}
+    points = helper.make_tensor_value_info("points", TensorProto.FLOAT, ["num_points", 4])
+    outputs = [helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["num_detections", 7]),
+               helper.make_tensor_value_info("scores", TensorProto.FLOAT, ["num_detections"]),
+               helper.make_tensor_value_info("labels", TensorProto.INT64, ["num_detections"])]
+    constants = {"rows": [-1, 25], "axis": [1], "zero": [0], "box": [-1, 7]}
+    nodes = [helper.make_node("Constant", [], [k], value=helper.make_tensor(k, TensorProto.INT64, [len(v)], v))
+             for k, v in constants.items()]
+    nodes += [helper.make_node("Reshape", ["points", "rows"], ["r"]),
+              helper.make_node("ReduceSum", ["r", "axis"], ["sums"], keepdims=0),
+              helper.make_node("Slice", ["sums", "zero", "zero"], ["scores"]),
+              helper.make_node("Reshape", ["scores", "box"], ["boxes"]),
+              helper.make_node("Cast", ["scores"], ["labels"], to=TensorProto.INT64)]
+    model = helper.make_model(helper.make_graph(nodes, "trap", [points], outputs),
+                              opset_imports=[helper.make_opsetid("", 18)])
+    helper.set_model_props(model, meta)
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+
+
+@pytest.fixture(scope="module")
+def trap_server(shipped_onnx, tmp_path_factory):
+    """A real ``tadp serve`` process serving the trap model; its base URL and process."""
+    import socket
+
+    from tadp.bench.load import wait_until_ready
+
+    path = tmp_path_factory.mktemp("trap") / "trap.onnx"
+    _trap_model(str(shipped_onnx[0]), path)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(__import__("os").environ, TADP_MODEL_PATH=str(path), TADP_PORT=str(port), TADP_THREADS="1",
+               TADP_LOG="warning", TADP_MAX_BODY_BYTES=str(64 << 20))
+    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        assert wait_until_ready(base), "the trap model's server did not start"
+        yield base, process
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+
+
+def test_onnxruntime_failing_inside_a_request_of_a_real_server_is_a_counted_500(trap_server):
+    import httpx
+
+    base, process = trap_server
+    octet = {"Content-Type": "application/octet-stream"}
+    before = _errors(base, "internal")
+    with httpx.Client(base_url=base, timeout=30) as c:
+        failed = c.post("/detect", content=np.zeros((10, 4), np.float32).tobytes(), headers=octet)
+        assert failed.status_code == 500
+        assert failed.json() == {"error": {"code": "internal", "message": "internal error"}}
+        assert "Reshape" not in failed.text and "onnx" not in failed.text.lower()
+        answered = c.post("/detect", content=np.zeros((25, 4), np.float32).tobytes(), headers=octet)
+        assert answered.status_code == 200 and answered.json()["boxes"] == []
+    assert _errors(base, "internal") == before + 1
+    assert process.poll() is None
+
+
+def _errors(base: str, cause: str) -> float:
+    import httpx
+
+    for line in httpx.get(base + "/metrics", timeout=5).text.splitlines():
+        if line.startswith(f'tadp_errors_total{{cause="{cause}"}}'):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def test_clients_that_disconnect_mid_upload_leave_no_task_or_memory_behind(trap_server):
+    """Raw sockets announce 32 MB, send 4 MB and close, 20 times over (one at a time: more at once would meet the
+    concurrency limit), against a real server: each is counted as a client disconnect, nothing stays in flight,
+    the resident memory does not grow, and the next request is answered."""
+    import socket
+    import time
+    from urllib.parse import urlparse
+
+    import httpx
+
+    from tadp.bench.load import resident_mb
+
+    base, process = trap_server
+    url = urlparse(base)
+    chunk = b"\0" * (4 << 20)
+
+    def abandon():
+        with socket.create_connection((url.hostname, url.port), timeout=10) as s:
+            s.sendall(b"POST /detect HTTP/1.1\r\nHost: x\r\nContent-Type: application/octet-stream\r\n"
+                      b"Content-Length: 33554432\r\n\r\n" + chunk)
+
+    def abandon_and_wait():
+        counted = _errors(base, "client_disconnect")
+        abandon()
+        deadline = time.time() + 30
+        while _errors(base, "client_disconnect") < counted + 1:
+            assert time.time() < deadline, "a disconnect was never noticed"
+            time.sleep(0.02)
+
+    abandon_and_wait()  # the first one pays for the buffers the service keeps
+    rss_before = resident_mb(process.pid)
+    for _ in range(20):
+        abandon_and_wait()
+    assert _metric(base, "tadp_in_flight") == 0
+    assert resident_mb(process.pid) - rss_before < 16, (rss_before, resident_mb(process.pid))
+    ok = httpx.post(base + "/detect", content=np.zeros((50, 4), np.float32).tobytes(),
+                    headers={"Content-Type": "application/octet-stream"}, timeout=30)
+    assert ok.status_code == 200
