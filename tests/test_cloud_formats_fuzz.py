@@ -1,8 +1,9 @@
 """Property-based fuzzing of the cloud decoders (hypothesis), with a fixed example budget per format.
 
 Property: for any bytes, a decoder returns a valid cloud (``[N, 4]`` float32, at most the point limit) or
-raises CloudFormatError; never another exception, never more than 2 s. Inputs are valid files of every variant
-mutated (byte flips, truncation, insertion, deletion, header tokens swapped for nasty ones) and headers built
+raises CloudFormatError; never another exception, never more than 2 s, never a peak allocation beyond a few
+copies of what the limits admit (tracemalloc, numpy's buffers included), whatever a header declares. Inputs are
+valid files of every variant mutated (byte flips, truncation, insertion, deletion, header tokens swapped for nasty ones) and headers built
 from random field values. ``TADP_FUZZ_EXAMPLES`` sets the budget (default 400 per test); the run is
 derandomized, so CI explores the same inputs each time, and the counts appear in pytest's summary."""
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 import time
+import tracemalloc
 from collections import Counter
 
 import numpy as np
@@ -27,6 +29,7 @@ FUZZ = settings(max_examples=BUDGET, deadline=None, derandomize=True, database=N
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 LIMITS = DecodeLimits(point_dim=4, max_points=10_000, max_bytes=1 << 20)
 SECONDS = 2.0
+PEAKS: dict[str, int] = {}  # the largest allocation peak seen per format, for the summary
 NASTY = [b"-1", b"0", b"1", b"4", b"65", b"4097", b"99999999999999999999", b"1e309", b"nan", b"inf", b"x", b"y",
          b"_", b"", b"'a'", b"None", b"True", b"(1,)", b"((3,), 4)", b"3j", b"{}", b"[", b"(", b"ascii", b"binary",
          b"binary_compressed", b"F", b"U", b"I", b"8", b"float", b"list", b"vertex", b"end_header", b"DATA",
@@ -34,8 +37,15 @@ NASTY = [b"-1", b"0", b"1", b"4", b"65", b"4097", b"99999999999999999999", b"1e3
 SEEDS = valid_files(np.random.default_rng(0).normal(0, 10, (20, 4)).astype(np.float32))
 
 
+def allocation_limit(limits: DecodeLimits) -> int:
+    """The most a decode may allocate at its peak (Python and numpy, as tracemalloc sees them): a few copies of
+    the largest body the limits admit, or of the largest cloud at the widest point; never what a header claims."""
+    return 4 * max(limits.max_bytes, limits.max_points * max(limits.point_dim, 4) * 8)
+
+
 def outcome(kind: str, data: bytes, limits: DecodeLimits = LIMITS) -> str:
     start = time.perf_counter()
+    tracemalloc.start()
     try:
         cloud = decode_cloud(data, kind, limits)
     except CloudFormatError:
@@ -44,6 +54,11 @@ def outcome(kind: str, data: bytes, limits: DecodeLimits = LIMITS) -> str:
         assert isinstance(cloud, np.ndarray) and cloud.dtype == np.float32 and cloud.ndim == 2, cloud
         assert cloud.shape[1] == 4 and len(cloud) <= limits.max_points
         result = "decoded"
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    PEAKS[kind] = max(PEAKS.get(kind, 0), peak)
+    assert peak <= allocation_limit(limits), f"{kind} decode of {len(data)} bytes allocated {peak} bytes"
     assert time.perf_counter() - start < SECONDS, f"{kind} decode of {len(data)} bytes took over {SECONDS} s"
     return result
 
@@ -167,3 +182,12 @@ def test_bin_with_any_point_dim():
 
     one()
     FUZZ_REPORT["bin any point_dim"] = counts
+
+
+def test_the_allocation_check_sees_the_decoded_cloud():
+    """The tracer counts numpy's buffers: decoding 10,000 points shows their 160 kB, so a decoder that allocated
+    what a header claims would be seen."""
+    cloud = np.random.default_rng(1).normal(0, 10, (10_000, 4)).astype(np.float32)
+    PEAKS.pop("bin", None)
+    assert outcome("bin", cloud.tobytes()) == "decoded"
+    assert cloud.nbytes <= PEAKS["bin"] <= allocation_limit(LIMITS)
