@@ -3,44 +3,30 @@
 Property: for any bytes, a decoder returns a valid cloud (``[N, 4]`` float32, at most the point limit) or
 raises CloudFormatError; never another exception, never more than 2 s, never a peak allocation beyond a few
 copies of what the limits admit (tracemalloc, numpy's buffers included), whatever a header declares. Inputs are
-valid files of every variant mutated (byte flips, truncation, insertion, deletion, header tokens swapped for nasty ones) and headers built
-from random field values. ``TADP_FUZZ_EXAMPLES`` sets the budget (default 400 per test); the run is
-derandomized, so CI explores the same inputs each time, and the counts appear in pytest's summary."""
+valid files of every variant mutated (byte flips, truncation, insertion, deletion, header tokens swapped for
+nasty ones) and headers built from random field values. ``TADP_FUZZ_EXAMPLES`` sets the budget (default 400 per
+test); the run is derandomized, so CI explores the same inputs each time, and the counts appear in pytest's
+summary."""
 
 from __future__ import annotations
 
-import os
-import re
 import time
 import tracemalloc
 from collections import Counter
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from tadp.core.cloud_formats import CloudFormatError, DecodeLimits, decode_cloud
 from cloud_samples import valid_files
 from support import FUZZ_REPORT
+from fuzzing import BUDGET, FUZZ, NASTY, SECONDS, allocation_limit, mutated
 
-BUDGET = int(os.environ.get("TADP_FUZZ_EXAMPLES", "400"))
-FUZZ = settings(max_examples=BUDGET, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 LIMITS = DecodeLimits(point_dim=4, max_points=10_000, max_bytes=1 << 20)
-SECONDS = 2.0
 PEAKS: dict[str, int] = {}  # the largest allocation peak seen per format, for the summary
-NASTY = [b"-1", b"0", b"1", b"4", b"65", b"4097", b"99999999999999999999", b"1e309", b"nan", b"inf", b"x", b"y",
-         b"_", b"", b"'a'", b"None", b"True", b"(1,)", b"((3,), 4)", b"3j", b"{}", b"[", b"(", b"ascii", b"binary",
-         b"binary_compressed", b"F", b"U", b"I", b"8", b"float", b"list", b"vertex", b"end_header", b"DATA",
-         b"\xff\xfe", b"'<f4'", b"'|O'", b"False", b"(100000000000, 4)", b"(3, 4.0)"]
 SEEDS = valid_files(np.random.default_rng(0).normal(0, 10, (20, 4)).astype(np.float32))
-
-
-def allocation_limit(limits: DecodeLimits) -> int:
-    """The most a decode may allocate at its peak (Python and numpy, as tracemalloc sees them): a few copies of
-    the largest body the limits admit, or of the largest cloud at the widest point; never what a header claims."""
-    return 4 * max(limits.max_bytes, limits.max_points * max(limits.point_dim, 4) * 8)
 
 
 def outcome(kind: str, data: bytes, limits: DecodeLimits = LIMITS) -> str:
@@ -61,28 +47,6 @@ def outcome(kind: str, data: bytes, limits: DecodeLimits = LIMITS) -> str:
     assert peak <= allocation_limit(limits), f"{kind} decode of {len(data)} bytes allocated {peak} bytes"
     assert time.perf_counter() - start < SECONDS, f"{kind} decode of {len(data)} bytes took over {SECONDS} s"
     return result
-
-
-@st.composite
-def mutated(draw, seeds: list[bytes]) -> bytes:
-    data = bytearray(draw(st.sampled_from(seeds)))
-    for _ in range(draw(st.integers(1, 4))):
-        op = draw(st.sampled_from(["flip", "truncate", "insert", "delete", "token", "token"]))
-        pos = draw(st.integers(0, max(len(data) - 1, 0)))
-        if op == "flip" and data:
-            data[pos] = draw(st.integers(0, 255))
-        elif op == "truncate":
-            del data[pos:]
-        elif op == "insert":
-            data[pos:pos] = draw(st.binary(max_size=16))
-        elif op == "delete":
-            del data[pos:pos + draw(st.integers(1, 16))]
-        else:  # swap one token of the header (its first 400 bytes) for a nasty one
-            tokens = list(re.finditer(rb"[^\s,:{}()]+", bytes(data[:400])))
-            if tokens:
-                token = draw(st.sampled_from(tokens))
-                data[token.start():token.end()] = draw(st.sampled_from(NASTY))
-    return bytes(data)
 
 
 words = st.sampled_from([b.decode("latin1") for b in NASTY] + ["x", "y", "z", "intensity", "rgb", "4", "1"])
