@@ -18,8 +18,8 @@ from .contract import check_contract
 from .metadata import ModelMetadata
 from .session import create_session
 
-__all__ = ["Box", "DetectionResult", "Detector", "OnnxBackend", "InputError", "RUNTIMES", "PRECISIONS",
-           "create_backend"]
+__all__ = ["Box", "DetectionResult", "Detector", "ServedModel", "OnnxBackend", "InputError", "RUNTIMES",
+           "PRECISIONS", "create_backend"]
 
 
 class OnnxBackend:
@@ -73,7 +73,29 @@ def create_backend(path: str | Path, runtime: str = "onnxruntime", precision: st
     return OpenVinoBackend(path, threads, precision)
 
 
-class Detector(Pipeline):
+class ServedModel(Pipeline):
+    """A pipeline over a backend that runs one ``tadp export`` file: which runtime, file and metadata.
+
+    :class:`Detector` runs the file here; the Ray service's ``RemoteDetector`` runs it on replicas."""
+
+    @property
+    def runtime(self) -> str:
+        return self.backend.name
+
+    @property
+    def path(self) -> Path:
+        return self.backend.path
+
+    @property
+    def sha256(self) -> str:
+        return self.backend.sha256
+
+    @property
+    def metadata(self) -> ModelMetadata:
+        return self.backend.metadata
+
+
+class Detector(ServedModel):
     """Runs a ``tadp export`` file on the CPU and post-processes its boxes.
 
     Points outside the model's range are ignored by the graph; points with a NaN or infinite value are dropped
@@ -92,25 +114,9 @@ class Detector(Pipeline):
         super().__init__(create_backend(path, runtime, precision, threads, memory_arena))
 
     @property
-    def runtime(self) -> str:
-        return self.backend.name
-
-    @property
-    def path(self) -> Path:
-        return self.backend.path
-
-    @property
-    def sha256(self) -> str:
-        return self.backend.sha256
-
-    @property
     def session(self):
         """The onnxruntime session (onnxruntime backend only)."""
         return self.backend.session
-
-    @property
-    def metadata(self) -> ModelMetadata:
-        return self.backend.metadata
 
     def raw(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The graph's outputs before NMS: boxes ``[M, 7]``, scores ``[M]``, labels ``[M]``."""

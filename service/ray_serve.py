@@ -31,7 +31,8 @@ from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 from ray.serve.exceptions import BackPressureError
 from ray.serve.handle import DeploymentHandle
 
-from tadp.core.pipeline import DetectionResult, Pipeline
+from tadp.core.pipeline import DetectionResult
+from tadp.runtime.detector import ServedModel
 from tadp.runtime.metadata import ModelMetadata
 
 from .app import create_app
@@ -141,7 +142,7 @@ class _RemoteModel:
         raise NotImplementedError("the remote model runs whole detections, see RemoteDetector.detect")
 
 
-class RemoteDetector(Pipeline):
+class RemoteDetector(ServedModel):
     """A :class:`tadp.runtime.detector.Detector` whose detections run on the ``tadp-model`` replicas.
 
     Blocking calls: the app runs them in its worker threads, as it does local inference. A replica lost during
@@ -153,22 +154,6 @@ class RemoteDetector(Pipeline):
         self._handle = handle
         described = self._call(handle.describe)
         super().__init__(_RemoteModel(described))
-
-    @property
-    def runtime(self) -> str:
-        return self.backend.name
-
-    @property
-    def path(self) -> Path:
-        return self.backend.path
-
-    @property
-    def sha256(self) -> str:
-        return self.backend.sha256
-
-    @property
-    def metadata(self) -> ModelMetadata:
-        return self.backend.metadata
 
     def detect(self, points, score_threshold: float | None = None, nms_iou: float | None = None,
                max_detections: int | None = None) -> DetectionResult:
