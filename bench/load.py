@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["serve_and_load", "wait_until_ready", "resident_mb"]
+__all__ = ["serve_and_load", "compare_services", "wait_until_ready", "resident_mb"]
 
 
 def wait_until_ready(base: str, timeout_s: float = 120) -> bool:
@@ -97,3 +97,36 @@ def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: in
     finally:
         process.terminate()
         process.wait(timeout=60)
+
+
+def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str, tuple[list[str], int]],
+                     rounds: int = 6) -> dict:
+    """Requests/s and p50 latency at 1 and 4 clients, posting every cloud ``rounds`` times, for each named
+    ``tadp serve`` set-up (extra arguments, threads): e.g. ``{"ray 2 x 1": (["--ray", "--replicas", "2"], 1)}``.
+    Each server is started, warmed up with 8 requests, measured and stopped in turn."""
+    bodies = [cloud.tobytes() for cloud in clouds] * rounds
+    results = {}
+    for name, (arguments, threads) in setups.items():
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        env = dict(os.environ, TADP_MODEL_PATH=onnx_path, TADP_PORT=str(port), TADP_THREADS=str(threads),
+                   TADP_MAX_CONCURRENCY="8", TADP_LOG="warning")
+        process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            if not wait_until_ready(base, timeout_s=240):
+                raise RuntimeError(f"the {name} server did not become ready")
+            _post_all(base, bodies[:8], 4)
+            row = {}
+            for clients in (1, 4):
+                start = time.perf_counter()
+                latencies = _post_all(base, bodies, clients)
+                row[str(clients)] = {"requests_per_s": len(latencies) / (time.perf_counter() - start),
+                                     "p50_ms": float(np.percentile(latencies, 50))}
+            results[name] = row
+        finally:
+            process.terminate()
+            process.wait(timeout=120)
+    return results

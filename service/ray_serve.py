@@ -126,20 +126,16 @@ class ModelReplica:
 
 
 class _RemoteModel:
-    """The backend attributes the HTTP app reads (metadata, path, sha256, runtime, precision), from a replica."""
+    """The backend attributes the HTTP app reads (metadata, path, sha256, runtime, precision), from a replica;
+    it has no ``raw``: :class:`RemoteDetector` runs whole detections there."""
 
     def __init__(self, described: dict):
         self.metadata = ModelMetadata.from_props(described["props"])
         self.post = self.metadata.post
-        self.point_columns = self.metadata.point_columns
-        self.columns = self.metadata.columns
         self.path = Path(described["name"])
         self.sha256 = described["sha256"]
         self.name = described["runtime"]
         self.precision = described["precision"]
-
-    def raw(self, points):  # never called: RemoteDetector.detect runs the whole pipeline on a replica
-        raise NotImplementedError("the remote model runs whole detections, see RemoteDetector.detect")
 
 
 class RemoteDetector(ServedModel):

@@ -413,6 +413,32 @@ def _serve_on_ray(args: argparse.Namespace, settings) -> int:
     return 0
 
 
+def _bench_serve(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.bench.load import compare_services
+    from tadp.core.cloud_formats import read_cloud
+
+    paths = _kitti_frames()
+    if not paths:
+        raise SystemExit("tadp bench-serve: needs the KITTI frames (set TADP_KITTI_DIR)")
+    setups = {f"tadp serve, {args.threads} threads": ([], args.threads)}
+    if args.ray:
+        for replicas in args.ray:
+            threads = max(1, args.threads // replicas)
+            setups[f"--ray --replicas {replicas} --threads {threads}"] = (["--ray", "--replicas", str(replicas)],
+                                                                           threads)
+    results = compare_services(args.onnx, [read_cloud(p) for p in paths], setups, rounds=args.rounds)
+    print("| | 1 client: req/s, p50 | 4 clients: req/s, p50 |\n|---|---|---|")
+    for name, row in results.items():
+        print(f"| `{name}` | " + " | ".join(f"{row[c]['requests_per_s']:.2f}, {row[c]['p50_ms']:.0f} ms"
+                                           for c in ("1", "4")) + " |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
@@ -630,6 +656,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", default=None)
     bench.add_argument("--markdown", default=None)
     bench.set_defaults(run=_bench)
+
+    bench_serve = commands.add_parser(
+        "bench-serve", help="POST /detect throughput of tadp serve against tadp serve --ray, on the real frames")
+    bench_serve.add_argument("--onnx", default=DEFAULT_ONNX)
+    bench_serve.add_argument("--threads", type=int, default=2, help="threads in all, shared by a set-up's replicas")
+    bench_serve.add_argument("--ray", type=int, action="append", default=None, metavar="REPLICAS",
+                             help="also time tadp serve --ray with this many replicas (repeatable)")
+    bench_serve.add_argument("--rounds", type=int, default=6, help="each frame is posted this many times")
+    bench_serve.add_argument("--json", default=None)
+    bench_serve.set_defaults(run=_bench_serve)
 
     synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
     synth.add_argument("--out", required=True)

@@ -67,3 +67,15 @@ def test_both_gemm_forms_compute_the_sparse_convolution():
         out = create_session(model, 1).run(None, {"features": padded, "neighbors": neighbors})[0]
         np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
     assert report["max_abs_diff"] < 1e-4 and report["real_pairs"] == int((neighbors < 50).sum())
+
+
+def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
+    """tadp bench-serve's measurement on the plain service (the Ray set-ups run the same code path): every
+    client count timed, latencies plausible."""
+    from tadp.bench.load import compare_services
+
+    frame = load_frame(kitti_dir, "000008")
+    results = compare_services(str(shipped_onnx[0]), [frame[:5000], frame], {"plain": ([], 1)}, rounds=2)
+    assert set(results) == {"plain"} and set(results["plain"]) == {"1", "4"}
+    for row in results["plain"].values():
+        assert row["requests_per_s"] > 0 and 0 < row["p50_ms"] < 60_000
