@@ -20,7 +20,6 @@ This module imports Ray: it is loaded by ``tadp serve --ray`` only (the optional
 from __future__ import annotations
 
 import asyncio
-import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +31,7 @@ from ray.serve.exceptions import BackPressureError
 from ray.serve.handle import DeploymentHandle
 
 from tadp.core.pipeline import DetectionResult
-from tadp.runtime.detector import ServedModel
+from tadp.runtime.detector import Detector, ServedModel
 from tadp.runtime.metadata import ModelMetadata
 
 from .app import create_app
@@ -95,8 +94,6 @@ class ModelReplica:
         settings as a dict (threads, runtime, precision, memory arena)."""
 
     def __init__(self, name: str, model: bytes, settings: dict):
-        from tadp.runtime.detector import Detector
-
         config = Settings(**settings)
         self._folder = tempfile.TemporaryDirectory(prefix="tadp-replica-")
         path = Path(self._folder.name) / name
@@ -111,11 +108,10 @@ class ModelReplica:
         self._one_at_a_time = asyncio.Lock()
 
     def describe(self) -> dict:
-        """What the HTTP app needs to answer like a local detector, and which process this replica is."""
+        """What the HTTP app needs to answer like a local detector."""
         backend = self.detector.backend
         return {"name": self.detector.path.name, "sha256": self.detector.sha256, "runtime": self.detector.runtime,
-                "precision": getattr(backend, "precision", "f32"), "props": dict(self.detector.metadata.raw),
-                "pid": os.getpid()}
+                "precision": getattr(backend, "precision", "f32"), "props": dict(self.detector.metadata.raw)}
 
     async def detect(self, points: np.ndarray, score_threshold: float | None, nms_iou: float | None,
                      max_detections: int | None) -> DetectionResult:
