@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -61,22 +62,32 @@ def _post_all(base: str, bodies: list[bytes], clients: int) -> list[float]:
     return latencies
 
 
-def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: int,
-                   mixed: list[np.ndarray] = (), mixed_rounds: int = 3) -> dict:
-    """Latency at 1 / 2 / 4 clients posting ``frame`` ``requests`` times each, and the peak RSS; then, if
-    ``mixed`` clouds are given, ``mixed_rounds`` rounds of 4 clients posting each of them 4 times, with the
-    resident memory after each round (the steady state of a service under mixed cloud sizes)."""
+@contextmanager
+def _running_service(onnx_path: str, threads: int, arguments: list[str] = ()):
+    """A ``tadp serve [arguments]`` process on a free loopback port, ready: (base URL, process); stopped after."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, TADP_MODEL_PATH=onnx_path, TADP_PORT=str(port), TADP_THREADS=str(threads),
                TADP_MAX_CONCURRENCY="8", TADP_LOG="warning")
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
-        if not wait_until_ready(base):
-            raise RuntimeError("the benchmark server did not become ready")
+        if not wait_until_ready(base, timeout_s=240):
+            raise RuntimeError(f"tadp serve {' '.join(arguments)} did not become ready")
+        yield base, process
+    finally:
+        process.terminate()
+        process.wait(timeout=120)
+
+
+def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: int,
+                   mixed: list[np.ndarray] = (), mixed_rounds: int = 3) -> dict:
+    """Latency at 1 / 2 / 4 clients posting ``frame`` ``requests`` times each, and the peak RSS; then, if
+    ``mixed`` clouds are given, ``mixed_rounds`` rounds of 4 clients posting each of them 4 times, with the
+    resident memory after each round (the steady state of a service under mixed cloud sizes)."""
+    with _running_service(onnx_path, threads) as (base, process):
         results = {}
         for clients in (1, 2, 4):
             start = time.perf_counter()
@@ -94,9 +105,6 @@ def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: in
                 results["mixed_rss_mb"].append(resident_mb(process.pid))
         results["peak_rss_mb"] = resident_mb(process.pid, "VmHWM")
         return results
-    finally:
-        process.terminate()
-        process.wait(timeout=60)
 
 
 def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str, tuple[list[str], int]],
@@ -107,17 +115,7 @@ def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str,
     bodies = [cloud.tobytes() for cloud in clouds] * rounds
     results = {}
     for name, (arguments, threads) in setups.items():
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        env = dict(os.environ, TADP_MODEL_PATH=onnx_path, TADP_PORT=str(port), TADP_THREADS=str(threads),
-                   TADP_MAX_CONCURRENCY="8", TADP_LOG="warning")
-        process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        base = f"http://127.0.0.1:{port}"
-        try:
-            if not wait_until_ready(base, timeout_s=240):
-                raise RuntimeError(f"the {name} server did not become ready")
+        with _running_service(onnx_path, threads, arguments) as (base, _):
             _post_all(base, bodies[:8], 4)
             row = {}
             for clients in (1, 4):
@@ -126,7 +124,4 @@ def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str,
                 row[str(clients)] = {"requests_per_s": len(latencies) / (time.perf_counter() - start),
                                      "p50_ms": float(np.percentile(latencies, 50))}
             results[name] = row
-        finally:
-            process.terminate()
-            process.wait(timeout=120)
     return results
