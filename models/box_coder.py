@@ -6,7 +6,13 @@ import math
 
 import torch
 
-__all__ = ["encode_boxes", "decode_boxes", "limit_period", "apply_direction"]
+__all__ = ["SIZE_DELTA_CLAMP", "encode_boxes", "decode_boxes", "limit_period", "apply_direction"]
+
+# Largest |log(size / anchor size)| decoded: sizes stay within 1/62.5 and 62.5 times the anchor's (detectron2's
+# ``scale_clamp``, log(1000 / 16), made symmetric). Without it a background anchor's size delta of 40 decodes
+# through ``exp`` to a 1e17 m box, and one of -8 to a 1 mm box: both are far outside any object, and both turn a
+# float32 rounding difference into a large difference of the decoded box, so no runtime could match another's.
+SIZE_DELTA_CLAMP = math.log(1000.0 / 16.0)
 
 
 def encode_boxes(boxes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
@@ -24,9 +30,13 @@ def encode_boxes(boxes: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
 
 
 def decode_boxes(deltas: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`encode_boxes`: boxes ``[..., 7]`` from residuals ``[..., 7]`` and anchors."""
+    """Inverse of :func:`encode_boxes`: boxes ``[..., 7]`` from residuals ``[..., 7]`` and anchors.
+
+    The size residuals are clamped to ``[-SIZE_DELTA_CLAMP, SIZE_DELTA_CLAMP]`` first, so a decoded size is within
+    62.5 times the anchor's either way; residuals inside that range decode exactly as without the clamp."""
     xa, ya, za, la, wa, ha, ra = torch.unbind(anchors, dim=-1)
     xt, yt, zt, lt, wt, ht, rt = torch.unbind(deltas, dim=-1)
+    lt, wt, ht = (t.clamp(-SIZE_DELTA_CLAMP, SIZE_DELTA_CLAMP) for t in (lt, wt, ht))
     diagonal = torch.sqrt(la ** 2 + wa ** 2)
     return torch.stack([xt * diagonal + xa, yt * diagonal + ya, zt * ha + za,
                         torch.exp(lt) * la, torch.exp(wt) * wa, torch.exp(ht) * ha, rt + ra], dim=-1)

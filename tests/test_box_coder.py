@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tadp.models.anchors import generate_anchors
-from tadp.models.box_coder import apply_direction, decode_boxes, encode_boxes, limit_period
+from tadp.models.box_coder import SIZE_DELTA_CLAMP, apply_direction, decode_boxes, encode_boxes, limit_period
 from tadp.models.config import AnchorConfig, preset
 
 
@@ -28,6 +28,22 @@ def test_round_trip():
     boxes = anchors + torch.randn(1000, 7, generator=gen).double() * 0.3
     boxes[:, 3:6] = boxes[:, 3:6].abs() + 0.1
     torch.testing.assert_close(decode_boxes(encode_boxes(boxes, anchors), anchors), boxes)
+
+
+def test_decode_clamps_size_residuals_to_62_5_times_the_anchor():
+    """A background anchor's residuals of +-40 decode to 62.5x / 1/62.5x the anchor's size, not 1e17 m or 1e-17 m;
+    residuals inside the clamp decode as the plain formula, and only the clamped ones lose their gradient."""
+    anchor = torch.tensor([10.0, 2.0, -1.0, 3.9, 1.6, 1.56, 0.0])
+    deltas = torch.tensor([[0.0, 0.0, 0.0, 40.0, -40.0, 4.0, 0.0],
+                           [0.0, 0.0, 0.0, -8.4, 0.5, -4.0, 0.0]], requires_grad=True)
+    boxes = decode_boxes(deltas, anchor)
+    assert math.isclose(SIZE_DELTA_CLAMP, math.log(62.5))
+    expected = torch.tensor([[3.9 * 62.5, 1.6 / 62.5, 1.56 * math.exp(4.0)],
+                             [3.9 / 62.5, 1.6 * math.exp(0.5), 1.56 * math.exp(-4.0)]])
+    torch.testing.assert_close(boxes[:, 3:6], expected)
+    boxes[:, 3:6].sum().backward()
+    clamped = torch.tensor([[True, True, False], [True, False, False]])
+    assert torch.all(deltas.grad[:, 3:6][clamped] == 0) and torch.all(deltas.grad[:, 3:6][~clamped] > 0)
 
 
 @pytest.mark.parametrize("yaw", [-3.1, -math.pi / 2, -0.2, 0.0, 0.7, math.pi / 2 + 0.01, 3.0, 2 * math.pi - 0.1])
