@@ -34,7 +34,8 @@ from tadp.core.geometry import bev_iou
 from tadp.core.nms import grouped_nms
 from tadp.core.stages import STAGE_OUTPUTS, stage_of_output
 from tadp.models import SingleStageDetector, build_model
-from tadp.models.config import DetectorConfig
+from tadp.models.config import CenterHeadConfig, DetectorConfig
+from tadp.models.heads import HeadMaps
 from tadp.runtime.contract import OUTPUTS, check_contract
 from tadp.runtime.metadata import ModelMetadata
 from tadp.runtime.session import create_session
@@ -247,6 +248,33 @@ def _compare_anchor_boxes(got: np.ndarray, expected: np.ndarray, dir_maps: np.nd
     return compared
 
 
+DECODE_STAGE_OUTPUTS = ("anchor_boxes", "anchor_scores", "anchor_labels")
+
+
+def _decoded_from_the_files_maps(model: SingleStageDetector, names: list[str], got: list[np.ndarray],
+                                 expected: list[np.ndarray]) -> list[np.ndarray]:
+    """The reference's decode-stage tensors recomputed from the file's own head maps (anchor heads), so the
+    decode stage is held to the gate for its own arithmetic, as every stage before it is for the whole chain up
+    to it: decoding amplifies its input's error (``exp`` of a size residual, a residual of 76 times a 4 m
+    diagonal), so a head-map difference well inside the gate could fail the decoded boxes' gate without any
+    error in the decoding. The production boxes are still compared end to end (one to one, BEV IoU, scores).
+    CenterPoint heads keep the chained reference."""
+    if isinstance(model.config.head, CenterHeadConfig):
+        return expected
+    maps_of = dict(zip(names, got))
+    if maps_of["dir_maps"].size == 0:
+        return expected
+    iou = maps_of["iou_maps"]
+    maps = HeadMaps(*(torch.from_numpy(np.ascontiguousarray(maps_of[n]))
+                      for n in ("cls_probs", "box_maps", "dir_maps")),
+                    torch.from_numpy(np.ascontiguousarray(iou)) if iou.size else None)
+    with torch.no_grad():
+        decoded = model.decode_all(maps)
+    local = {"anchor_boxes": decoded.boxes.numpy(), "anchor_scores": decoded.scores.numpy(),
+             "anchor_labels": decoded.labels.numpy()}
+    return [local[n] if n in local else e for n, e in zip(names, expected)]
+
+
 def _match_boxes(a_boxes, a_scores, a_labels, b_boxes, b_scores, b_labels,
                  gate: Tolerance = TOLERANCES["f32"]) -> tuple[float, float, bool, str]:
     """Reference ``a`` against ``b``: (min IoU of the matches, max |score diff| of the matches, ok, note)."""
@@ -335,6 +363,7 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
                 # The adapter leads with SingleStageDetector.predict's own outputs (same modules, same order:
                 # tests/test_export.py pins them equal), so the model runs once per cloud, not twice.
                 ref, expected = every[:len(OUTPUTS)], every[len(OUTPUTS):]
+                expected = _decoded_from_the_files_maps(model, names, got, expected)
                 by_name = dict(zip(names, expected))
                 for name, g, e in zip(names, got, expected):
                     compared = _compare(name, g, e, stage_tolerance)

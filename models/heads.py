@@ -6,10 +6,10 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from .config import TADHConfig
+from .layers import log_sigmoid
 from .ops.deform_conv import DeformConv2d
 
 __all__ = ["HeadMaps", "AnchorHeadSingle", "TADH"]
@@ -72,7 +72,8 @@ class TADH(nn.Module):
 
     * ``sigma(sqrt(P_cls * D_cls))`` multiplies logits that can be negative. We read it as the geometric mean of
       the two probabilities, ``sqrt(sigma(P_cls) * sigma(D_cls))``, computed as
-      ``exp((logsigmoid(P) + logsigmoid(D)) / 2)``: always in (0, 1), finite gradients, exportable.
+      ``exp((logsigmoid(P) + logsigmoid(D)) / 2)``: always in (0, 1), finite gradients, exportable
+      (:func:`~.layers.log_sigmoid`, exact in float32 where the exported ``Log(Sigmoid)`` is not).
     * Algorithm 1 computes ``D_dir`` but deforms the direction with ``D_box``; we follow the algorithm and do
       not build the unused ``FC_dir``.
     * The deformable convolutions start as the identity (centre tap) and the offsets as small random values, so
@@ -136,7 +137,7 @@ class TADH(nn.Module):
                 raise ValueError("this TADH uses height attention: pass the geometric-branch features")
             dmap = dmap * (1 + torch.sigmoid(self.height_attention(geometric)))
         d_cls, d_box, d_iou = _float32(self.fc_cls(dmap), self.fc_box(dmap), self.fc_iou(dmap))
-        cls_probs = torch.exp(0.5 * (F.logsigmoid(p_cls) + F.logsigmoid(d_cls)))
+        cls_probs = torch.exp(0.5 * (log_sigmoid(p_cls) + log_sigmoid(d_cls)))
         box, direction = _float32(self.deform_box(p_box, d_box), self.deform_dir(p_dir, d_box))
         iou = 0.5 * (d_iou + p_iou)
         return HeadMaps(cls_probs, box, direction, iou)

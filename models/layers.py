@@ -40,3 +40,14 @@ def batch_norm_rows(module: nn.BatchNorm1d, rows: torch.Tensor) -> torch.Tensor:
             shift = shift + module.bias
         return rows * scale + shift
     return module(rows)
+
+
+def log_sigmoid(x: torch.Tensor) -> torch.Tensor:
+    """``log(sigmoid(x))`` as ``min(x, 0) - log1p(exp(-|x|))``: within a few float32 ulps over the whole range,
+    in every runtime.
+
+    ``F.logsigmoid`` exports as ``Log(Sigmoid(x))``, and onnxruntime's Sigmoid is off by up to 5x (relative)
+    below x = -15 (measured: 1.6e-7 absolute against 3e-8 at x = -17.75), so its log is off by up to 1.6: through
+    TADH's geometric-mean class probability that put 1.9e-4 into a probability on a real frame."""
+    return torch.clamp(x, max=0.0) - torch.log1p(torch.exp(-torch.abs(x)))
+

@@ -126,3 +126,37 @@ def test_deform_conv_exports_with_dynamic_size(tmp_path):
             expected = module(x).numpy()
         got = session.run(None, {"x": x.numpy()})[0]
         assert np.abs(got - expected).max() <= 1e-4
+
+
+class GeometricMeanProbability(torch.nn.Module):
+    """TADH's class probability from its two logits, ``sqrt(sigmoid(p) * sigmoid(d))``, in log space."""
+
+    def __init__(self, log_sigmoid):
+        super().__init__()
+        self.log_sigmoid = log_sigmoid
+
+    def forward(self, p, d):
+        return torch.exp(0.5 * (self.log_sigmoid(p) + self.log_sigmoid(d)))
+
+
+@pytest.mark.parametrize("form", ["ours", "torch"])
+def test_log_sigmoid_is_exact_in_onnxruntime_where_log_of_sigmoid_is_not(tmp_path, form):
+    """Against the float64 definition over logits from -40 to 40: our form stays within float32 rounding in
+    onnxruntime; F.logsigmoid, exported as Log(Sigmoid), is off by far more (its Sigmoid below -15)."""
+    from tadp.models.layers import log_sigmoid
+
+    fn = log_sigmoid if form == "ours" else torch.nn.functional.logsigmoid
+    p = torch.linspace(-40, 40, 4001)
+    d = torch.flip(p, [0])
+    n = torch.export.Dim("n")
+    session = export(GeometricMeanProbability(fn), (p, d), ({0: n}, {0: n}), str(tmp_path / "prob.onnx"),
+                     ["p", "d"])
+    got = session.run(None, {"p": p.numpy(), "d": d.numpy()})[0].astype(np.float64)
+    pd, dd = p.double(), d.double()
+    exact = torch.sqrt(torch.sigmoid(pd) * torch.sigmoid(dd)).numpy()
+    error = float(np.abs(got - exact).max())
+    if form == "ours":
+        assert error < 1e-6, error
+        torch.testing.assert_close(log_sigmoid(pd), torch.nn.functional.logsigmoid(pd), rtol=1e-12, atol=1e-12)
+    else:  # the exporter's form: what made the trained model fail the 1e-4 gate in onnxruntime
+        assert error > 1e-5, error
