@@ -222,35 +222,6 @@ def _compare_labels(got: np.ndarray, expected: np.ndarray, cls_probs: np.ndarray
     return StageResult("anchor_labels", ok, tuple(expected.shape), note=note)
 
 
-def _compare_anchor_boxes(got: np.ndarray, expected: np.ndarray, dir_maps: np.ndarray, num_bins: int,
-                          tolerance: float) -> StageResult:
-    """Every anchor's box, with its heading decided where it is decided: the direction classifier's two best bins
-    may swap at an anchor whose logits lie within twice what the ``dir_maps`` stage may differ by (``tolerance``,
-    absolute or peak-relative as :func:`_compare`), and such an anchor's yaw may then differ by the bin period
-    (pi for two bins). Those anchors are compared with yaw modulo the period; every other value exactly as
-    :func:`_compare`."""
-    if dir_maps.size != len(expected) * num_bins:  # not one logit per anchor and bin (CenterPoint)
-        return _compare("anchor_boxes", got, expected, tolerance)
-    logits = dir_maps[0].transpose(1, 2, 0).reshape(len(expected), num_bins)
-    top2 = np.sort(logits, axis=1)[:, -2:]
-    allowed = tolerance * max(float(np.abs(dir_maps).max()), 1.0)
-    tied = (top2[:, 1] - top2[:, 0]) <= 2 * allowed
-    period = 2 * np.pi / num_bins
-    yaw_diff = got[:, 6].astype(np.float64) - expected[:, 6]
-    wrapped = yaw_diff - np.round(yaw_diff / period) * period
-    flipped = tied & (np.abs(wrapped) < np.abs(yaw_diff))
-    adjusted = got.astype(np.float64).copy()
-    adjusted[flipped, 6] = expected[flipped, 6] + wrapped[flipped]
-    compared = _compare("anchor_boxes", adjusted, expected, tolerance)
-    if flipped.any():
-        compared.note = (f"{int(flipped.sum())} headings differ by the bin period, all at direction ties"
-                         + (f"; {compared.note}" if compared.note else ""))
-    return compared
-
-
-DECODE_STAGE_OUTPUTS = ("anchor_boxes", "anchor_scores", "anchor_labels")
-
-
 def _decoded_from_the_files_maps(model: SingleStageDetector, names: list[str], got: list[np.ndarray],
                                  expected: list[np.ndarray]) -> list[np.ndarray]:
     """The reference's decode-stage tensors recomputed from the file's own head maps (anchor heads), so the
@@ -369,9 +340,6 @@ def run_parity(onnx_path: str | Path, clouds: dict[str, np.ndarray], checkpoint:
                     compared = _compare(name, g, e, stage_tolerance)
                     if name == "anchor_labels" and not compared.ok and g.shape == e.shape:
                         compared = _compare_labels(g, e, by_name["cls_probs"], model.num_classes, stage_tolerance)
-                    elif name == "anchor_boxes" and not compared.ok and g.shape == e.shape:
-                        compared = _compare_anchor_boxes(g, e, by_name["dir_maps"], model.config.post.num_dir_bins,
-                                                         stage_tolerance)
                     compared.stage = stage_of_output(name)
                     result.stages.append(compared)
             # The production file against SingleStageDetector.predict: the same boxes, matched one to one (near-equal

@@ -417,19 +417,3 @@ def test_parity_accepts_label_flips_only_at_class_ties():
     assert _compare_labels(np.array([0, 1]), expected, probs, 3, 1e-4).ok  # the tie may go either way
     assert not _compare_labels(np.array([1, 0]), expected, probs, 3, 1e-4).ok  # a decided label may not
 
-
-def test_parity_accepts_heading_flips_only_at_direction_ties():
-    from tadp.export.parity import _compare_anchor_boxes
-
-    # [1, A * bins, H, W] with A = 1, 2 bins over a 1 x 2 map: anchor 0's two direction logits tie within 1e-6.
-    logits = np.array([[0.300000, 0.300001], [-2.0, 3.0]], np.float32).T.reshape(1, 2, 1, 2)
-    expected = np.array([[1.0, 2.0, -1.0, 3.9, 1.6, 1.5, 0.2], [5.0, 6.0, -1.0, 3.9, 1.6, 1.5, -0.4]], np.float32)
-    at_tie = expected.copy()
-    at_tie[0, 6] += np.pi
-    assert _compare_anchor_boxes(at_tie, expected, logits, 2, 1e-4).ok  # the tie may go either way
-    decided = expected.copy()
-    decided[1, 6] -= np.pi
-    assert not _compare_anchor_boxes(decided, expected, logits, 2, 1e-4).ok  # a decided heading may not
-    moved = at_tie.copy()
-    moved[0, 0] += 1e-2
-    assert not _compare_anchor_boxes(moved, expected, logits, 2, 1e-4).ok  # nor may anything else at the tie
