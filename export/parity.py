@@ -34,7 +34,7 @@ from tadp.core.geometry import bev_iou
 from tadp.core.nms import grouped_nms
 from tadp.core.stages import STAGE_OUTPUTS, stage_of_output
 from tadp.models import SingleStageDetector, build_model
-from tadp.models.config import CenterHeadConfig, DetectorConfig
+from tadp.models.config import DetectorConfig
 from tadp.models.heads import HeadMaps
 from tadp.runtime.contract import OUTPUTS, check_contract
 from tadp.runtime.metadata import ModelMetadata
@@ -230,10 +230,8 @@ def _decoded_from_the_files_maps(model: SingleStageDetector, names: list[str], g
     diagonal), so a head-map difference well inside the gate could fail the decoded boxes' gate without any
     error in the decoding. The production boxes are still compared end to end (one to one, BEV IoU, scores).
     CenterPoint heads keep the chained reference."""
-    if isinstance(model.config.head, CenterHeadConfig):
-        return expected
     maps_of = dict(zip(names, got))
-    if maps_of["dir_maps"].size == 0:
+    if maps_of["dir_maps"].size == 0:  # a CenterPoint head: no direction bins, CenterMaps rather than HeadMaps
         return expected
     iou = maps_of["iou_maps"]
     maps = HeadMaps(*(torch.from_numpy(np.ascontiguousarray(maps_of[n]))

@@ -416,4 +416,3 @@ def test_parity_accepts_label_flips_only_at_class_ties():
     expected = np.array([1, 1])
     assert _compare_labels(np.array([0, 1]), expected, probs, 3, 1e-4).ok  # the tie may go either way
     assert not _compare_labels(np.array([1, 0]), expected, probs, 3, 1e-4).ok  # a decided label may not
-
