@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from .config import VoxelConfig
-from .ops.lookup import arange32, lookup, ones_uint8, scatter
+from .ops.lookup import arange32, lookup, scatter
 
 __all__ = ["Voxelizer", "PillarVoxelizer", "cell_thresholds"]
 
@@ -140,18 +140,24 @@ class Voxelizer(nn.Module):
         size_x, size_y, size_z = self.config.grid_size
 
         # Compact ids of the occupied bird's-eye columns (a 1600 x 1408 table is small; the 90M-cell 3-D grid is not).
-        # Int32 tables and lookups throughout (``ops.lookup``: several times faster in onnxruntime than int64).
+        # A column is first named by its last point (a scatter-max of point + 1), and the points that name one get
+        # compact ids: a NonZero over the N points rather than over the 2.25M cells of an occupancy grid (3 ms in
+        # onnxruntime at KITTI's full resolution). Which id a column gets is immaterial: voxels are numbered by
+        # their first point below. Int32 tables and lookups throughout (``ops.lookup``: several times faster in
+        # onnxruntime than int64).
         device = points.device
-        column = cell_y * size_x + cell_x
-        occupied = scatter(torch.zeros(size_x * size_y, dtype=torch.uint8, device=device), column,
-                           ones_uint8(column))
-        columns = torch.nonzero(occupied).squeeze(1)
-        column_id = scatter(torch.zeros(size_x * size_y, dtype=torch.int32, device=device), columns,
-                            arange32(0, columns.shape[0], device))
-        slot = lookup(column_id, column) * size_z + cell_z  # one slot per (column, z) voxel
-
         order = arange32(0, num_points, device)
-        first = torch.full((columns.shape[0] * size_z,), num_points, dtype=torch.int32, device=device)
+        column = cell_y * size_x + cell_x
+        last_point = scatter(torch.zeros(size_x * size_y, dtype=torch.int32, device=device), column, order + 1,
+                             reduce="amax")
+        name = lookup(last_point, column)  # [N]: 1 + the last point of each point's column
+        naming = torch.nonzero(name == order + 1).squeeze(1).int()
+        column_id = scatter(torch.zeros(num_points + 1, dtype=torch.int32, device=device), naming + 1,
+                            arange32(0, naming.shape[0], device))
+        slot = lookup(column_id, name) * size_z + cell_z  # one slot per (column, z) voxel
+        num_columns = naming.shape[0]
+
+        first = torch.full((num_columns * size_z,), num_points, dtype=torch.int32, device=device)
         first = scatter(first, slot, order, reduce="amin")
         # A point is its voxel's first exactly when it is the minimum of its slot; NonZero then lists the voxels
         # in order of first appearance.
