@@ -20,7 +20,7 @@ from .contract import check_contract
 from .metadata import ModelMetadata
 
 __all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available", "compile_for_cpu", "run_all",
-           "read_metadata_props"]
+           "read_metadata_props", "lookups_as_gather"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
 _ELEMENT_TYPES = {"f32": "tensor(float)", "i64": "tensor(int64)", "i32": "tensor(int32)", "f16": "tensor(float16)",
@@ -70,6 +70,30 @@ def read_metadata_props(path: Path) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
+def lookups_as_gather(model) -> int:
+    """Rewrites, in OpenVINO's in-memory ``model``, every GatherElements whose data and indices are 1-D (the
+    integer table lookups of the voxelizer and the index maps, ``tadp.models.ops.lookup``) as a Gather on axis 0,
+    the same operation for 1-D inputs; returns how many. The file is not changed.
+
+    The file writes them as GatherElements because onnxruntime runs that about 3x faster than Gather on int32
+    tables; OpenVINO's CPU plugin is the other way round: GatherElements runs in a reference kernel, Gather of
+    scalars in a vectorised one (lite preset, KITTI 000008, 1 thread: the index maps' GatherElements 7.6 ms)."""
+    import openvino.opset8 as ops
+
+    replaced = 0
+    for node in model.get_ordered_ops():
+        if node.get_type_name() != "GatherElements":
+            continue
+        data, index = node.input_value(0), node.input_value(1)
+        if data.get_partial_shape().rank.get_length() != 1 or index.get_partial_shape().rank.get_length() != 1:
+            continue
+        gather = ops.gather(data, index, ops.constant(np.int64(0)))
+        gather.set_friendly_name(node.get_friendly_name())
+        node.output(0).replace(gather.output(0))
+        replaced += 1
+    return replaced
+
+
 def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32"):
     """An OpenVINO ``CompiledModel`` of the ONNX file for the CPU, its contract checked first."""
     if precision not in OPENVINO_PRECISIONS:
@@ -81,6 +105,7 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     core = ov.Core()
     model = core.read_model(str(path))
     check_contract(_Interface(model))
+    lookups_as_gather(model)
     config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = int(threads)

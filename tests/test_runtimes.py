@@ -80,6 +80,61 @@ def test_openvino_f32_gives_the_onnxruntime_boxes(shipped_onnx, kitti_dir):
 
 
 @needs_openvino
+def test_openvino_lookups_become_gathers_only_where_1d():
+    """``lookups_as_gather``: GatherElements of a 1-D table is Gather on axis 0; a 2-D one is left alone."""
+    import openvino as ov
+    from onnx import TensorProto, helper
+
+    from tadp.runtime.openvino_backend import lookups_as_gather
+
+    info = helper.make_tensor_value_info
+    graph = helper.make_graph(
+        [helper.make_node("GatherElements", ["table", "index"], ["looked_up"], axis=0),
+         helper.make_node("GatherElements", ["grid", "grid_index"], ["picked"], axis=1)], "lookups",
+        [info("table", TensorProto.INT32, [None]), info("index", TensorProto.INT32, [None]),
+         info("grid", TensorProto.FLOAT, [None, 5]), info("grid_index", TensorProto.INT64, [None, 3])],
+        [info("looked_up", TensorProto.INT32, None), info("picked", TensorProto.FLOAT, None)])
+    data = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString()
+    core = ov.Core()
+    model = core.read_model(data, b"")
+    assert lookups_as_gather(model) == 1
+    kinds = sorted(node.get_type_name() for node in model.get_ordered_ops() if "Gather" in node.get_type_name())
+    assert kinds == ["Gather", "GatherElements"]
+    rng = np.random.default_rng(0)
+    table = rng.integers(-2**31, 2**31 - 1, 1000, dtype=np.int64).astype(np.int32)
+    index = rng.integers(0, 1000, 5000).astype(np.int32)
+    grid = rng.standard_normal((7, 5)).astype(np.float32)
+    grid_index = rng.integers(0, 5, (7, 3))
+    compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    looked_up, picked = compiled({"table": table, "index": index, "grid": grid, "grid_index": grid_index}).to_tuple()
+    np.testing.assert_array_equal(looked_up, table[index])
+    np.testing.assert_array_equal(picked, np.take_along_axis(grid, grid_index, axis=1))
+
+
+@needs_openvino
+def test_openvino_lookup_rewrite_changes_no_output(shipped_onnx, kitti_dir):
+    """The shipped graph compiled with and without the rewrite: every output identical, bit for bit."""
+    import openvino as ov
+
+    from tadp.runtime.openvino_backend import lookups_as_gather
+
+    path, _ = shipped_onnx
+    core = ov.Core()
+    outputs = []
+    for rewrite in (False, True):
+        model = core.read_model(str(path))
+        if rewrite:
+            assert lookups_as_gather(model) > 20  # 46 in the shipped preset's graph
+        compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": 2})
+        outputs.append([[np.asarray(t).copy() for t in compiled({"points": load_frame(kitti_dir, f)}).to_tuple()]
+                        for f in ("000002", "000008")])
+    for plain, rewritten in zip(*outputs):
+        assert len(plain[0]) > 0
+        for a, b in zip(plain, rewritten):
+            np.testing.assert_array_equal(a, b)
+
+
+@needs_openvino
 def test_openvino_bf16_finds_what_f32_finds(shipped_onnx, kitti_dir):
     path, _ = shipped_onnx
     clouds = _frames(kitti_dir)
