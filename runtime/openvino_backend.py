@@ -77,7 +77,8 @@ def lookups_as_gather(model) -> int:
 
     The file writes them as GatherElements because onnxruntime runs that about 3x faster than Gather on int32
     tables; OpenVINO's CPU plugin is the other way round: GatherElements runs in a reference kernel, Gather of
-    scalars in a vectorised one (lite preset, KITTI 000008, 1 thread: the index maps' GatherElements 7.6 ms)."""
+    scalars in a vectorised one (shipped preset, KITTI 000002, 1 thread, f32: the lookups took 15.3 ms as
+    GatherElements, 4.6 ms as Gather)."""
     import openvino.opset8 as ops
 
     replaced = 0
@@ -85,7 +86,8 @@ def lookups_as_gather(model) -> int:
         if node.get_type_name() != "GatherElements":
             continue
         data, index = node.input_value(0), node.input_value(1)
-        if data.get_partial_shape().rank.get_length() != 1 or index.get_partial_shape().rank.get_length() != 1:
+        if not all(port.get_partial_shape().rank.is_static and port.get_partial_shape().rank.get_length() == 1
+                   for port in (data, index)):
             continue
         gather = ops.gather(data, index, ops.constant(np.int64(0)))
         gather.set_friendly_name(node.get_friendly_name())
