@@ -12,7 +12,7 @@ import pytest
 
 from tadp.bench.accuracy import matched_share
 from tadp.runtime.detector import Detector
-from tadp.runtime.openvino_backend import openvino_available
+from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available
 from support import FRAMES, load_frame
 
 needs_openvino = pytest.mark.skipif(not openvino_available(),
@@ -85,8 +85,6 @@ def test_openvino_lookups_become_gathers_only_where_1d():
     import openvino as ov
     from onnx import TensorProto, helper
 
-    from tadp.runtime.openvino_backend import lookups_as_gather
-
     info = helper.make_tensor_value_info
     graph = helper.make_graph(
         [helper.make_node("GatherElements", ["table", "index"], ["looked_up"], axis=0),
@@ -115,8 +113,6 @@ def test_openvino_lookups_become_gathers_only_where_1d():
 def test_openvino_lookup_rewrite_changes_no_output(shipped_onnx, kitti_dir):
     """The shipped graph compiled with and without the rewrite: every output identical, bit for bit."""
     import openvino as ov
-
-    from tadp.runtime.openvino_backend import lookups_as_gather
 
     path, _ = shipped_onnx
     core = ov.Core()
