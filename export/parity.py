@@ -9,11 +9,13 @@
    BEV IoU >= 0.999, |score difference| <= 1e-4, same label.
 
 The same file runs on either runtime (``runtime="onnxruntime" | "openvino"``). The gate depends on the arithmetic
-(:data:`TOLERANCES`): f32 on either runtime is held to the numbers above. bf16 (OpenVINO on AMX) and an int8 file
-carry about 3 and 2 significant digits: their stages are held to 25 % of each tensor's peak (bf16 measured up to 17 %
-in the direction logits, where the deformable sampling moves with its offsets; int8: not compared, the
-file has no stage outputs), and their detections must find at least 90 % of the reference's boxes (same label,
-BEV IoU >= 0.5) with the matched scores within 0.05. The integer stages stay identical in every mode.
+(:data:`TOLERANCES`): f32 on either runtime is held to the numbers above. bf16 (OpenVINO) and an int8 file carry
+about 3 and 2 significant digits and are held to their detections: at least 90 % of the reference's boxes found
+(same label; bf16: BEV IoU >= 0.9, scores within 0.02, measured on the shipped checkpoint's real frames: IoU >=
+0.946, scores within 0.0042; int8: IoU >= 0.5, scores within 0.05). Their stages are not gated: a bf16 tensor's
+error follows its activations' range, which on real full sweeps reaches 1,600 in the neck at the map's edge where
+there is no car (the direction logits there were 192 of their peak of 273 apart, at a class probability of
+1e-4), and an int8 file has no stage outputs. Where stages are compared (f32), the integer ones must be identical.
 
 Clouds: the real KITTI frames (export with one, validate on all) and clouds of other sizes and shapes: empty,
 one point, all out of range, duplicated points, NaN and Inf values, more non-empty voxels than the cap.
@@ -66,7 +68,7 @@ class Tolerance:
 
 TOLERANCES = {
     "f32": Tolerance(stage=1e-4, box_iou=0.999, score=1e-4, exact_boxes=True),
-    "bf16": Tolerance(stage=0.25, box_iou=0.5, score=0.05, exact_boxes=False, min_matched=0.9),
+    "bf16": Tolerance(stage=None, box_iou=0.9, score=0.02, exact_boxes=False, min_matched=0.9),
     "int8": Tolerance(stage=None, box_iou=0.5, score=0.05, exact_boxes=False, min_matched=0.9),
 }
 

@@ -3,7 +3,8 @@
 OpenVINO reads the standard-operator file unchanged (NonZero, ScatterND, GridSample, TopK and, for an int8 file,
 QuantizeLinear / DequantizeLinear). ``precision`` is its inference precision for the floating-point arithmetic:
 ``f32``, or ``bf16`` on the CPU's AMX / AVX-512 bf16 units. On those CPUs OpenVINO's default is bf16, so f32 is
-always asked for explicitly. An int8 file's quantized operators run in int8 under either.
+always asked for explicitly. An int8 file's quantized operators run in int8 under either. Under bf16 the
+voxelizer's arithmetic is kept in f32 (:func:`voxelizer_kept_f32`).
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from tadp.core.points import as_points
 from .contract import check_contract
 from .metadata import ModelMetadata
 
-__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available", "compile_for_cpu", "run_all",
-           "read_metadata_props", "lookups_as_gather"]
+__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile", "compile_for_cpu",
+           "run_all", "read_metadata_props", "lookups_as_gather", "voxelizer_kept_f32"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
 _ELEMENT_TYPES = {"f32": "tensor(float)", "i64": "tensor(int64)", "i32": "tensor(int32)", "f16": "tensor(float16)",
@@ -96,8 +97,69 @@ def lookups_as_gather(model) -> int:
     return replaced
 
 
-def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32"):
-    """An OpenVINO ``CompiledModel`` of the ONNX file for the CPU, its contract checked first."""
+# The operators OpenVINO's bf16 mode treats as the network's arithmetic (its CPU plugin's list, restricted to the
+# ones a tadp graph has): lowered to bf16 wherever they are, and the boundary of the graph's f32 tail.
+_MATRIX_OPS = frozenset({"Convolution", "GroupConvolution", "ConvolutionBackpropData", "MatMul", "Interpolate"})
+# Operators that only move or reshape data: a value keeps its precision through them.
+_DATA_MOVEMENT = frozenset({"Reshape", "Squeeze", "Unsqueeze", "Gather", "Transpose"})
+
+
+def voxelizer_kept_f32(model) -> list[str]:
+    """Makes the float results of the graph's head (everything computed from the points before the first matrix
+    operator: the voxelizer) extra outputs of OpenVINO's in-memory ``model``; returns their names. The file is not
+    changed and :func:`run_all` returns only the file's outputs.
+
+    Why: under ``INFERENCE_PRECISION_HINT=bf16`` OpenVINO lowers every float operator to bf16 except the graph's
+    tail, the operators between the last matrix operator and an output. The voxelizer is at the other end: in bf16
+    its range checks, voxel coordinates and per-voxel means carry 8 significant bits (0.25 m steps at 40 m), so
+    points change voxels and the first convolution sees shifted coordinates. An output makes them tail. Measured
+    on the shipped preset, 200 synthetic validation frames: Car 3D AP40 @0.7 moderate 94.78 -> 97.69 (f32: 97.69),
+    f32 boxes matched 96.6 % -> 100 %; time per frame unchanged within noise (KITTI 000008, 2 threads: 46.5 / 47.4 ms).
+
+    From each float tensor where the head meets the rest of the graph, the walk goes up through data-movement
+    operators (reshape, gather) to the tensor that computed it: the voxel features, not their gathered
+    ``[N, 27 * C]`` copies, become the output (a copy per inference of a few hundred kilobytes)."""
+    import openvino as ov
+
+    downstream: set[str] = set()  # reached through a matrix operator
+    from_points: set[str] = set()  # computed from a Parameter (not constant-only)
+    for node in model.get_ordered_ops():
+        name = node.get_friendly_name()
+        parents = [node.input_value(i).get_node() for i in range(node.get_input_size())]
+        if node.get_type_name() in _MATRIX_OPS or any(p.get_friendly_name() in downstream for p in parents):
+            downstream.add(name)
+        if node.get_type_name() == "Parameter" or any(p.get_friendly_name() in from_points for p in parents):
+            from_points.add(name)
+    kept: dict[str, object] = {}
+    for node in model.get_ordered_ops():
+        name = node.get_friendly_name()
+        if name in downstream or name not in from_points or node.get_type_name() == "Parameter":
+            continue
+        for output in node.outputs():
+            if output.get_element_type() != ov.Type.f32 or not any(
+                    target.get_node().get_friendly_name() in downstream for target in output.get_target_inputs()):
+                continue
+            source = output
+            while (source.get_node().get_type_name() in _DATA_MOVEMENT
+                   and source.get_node().input_value(0).get_node().get_friendly_name() in from_points):
+                source = source.get_node().input_value(0)
+            if source.get_node().get_type_name() != "Parameter":
+                kept[f"{source.get_node().get_friendly_name()}:{source.get_index()}"] = source
+    model.add_outputs(list(kept.values()))
+    return list(kept)
+
+
+@dataclass(frozen=True)
+class CompiledFile:
+    """An OpenVINO ``CompiledModel`` of a tadp file; its first ``file_outputs`` outputs are the file's, in the
+    file's order (any further ones were added by :func:`voxelizer_kept_f32`)."""
+
+    compiled: object
+    file_outputs: int
+
+
+def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32") -> CompiledFile:
+    """The ONNX file compiled by OpenVINO for the CPU, its contract checked first."""
     if precision not in OPENVINO_PRECISIONS:
         raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
     try:
@@ -107,18 +169,22 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     core = ov.Core()
     model = core.read_model(str(path))
     check_contract(_Interface(model))
+    file_outputs = len(model.outputs)
     lookups_as_gather(model)
+    if precision == "bf16":
+        voxelizer_kept_f32(model)
     config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = int(threads)
-    return core.compile_model(model, "CPU", config)
+    return CompiledFile(core.compile_model(model, "CPU", config), file_outputs)
 
 
-def run_all(compiled, points: np.ndarray) -> list[np.ndarray]:
-    """Every output of ``compiled`` for one cloud, in the graph's order."""
-    request = compiled.create_infer_request()  # one per call: requests are not shared across threads
-    columns = compiled.input(0).get_partial_shape()[1].get_length()  # the model's point columns (static)
-    return [np.asarray(t) for t in request.infer({"points": as_points(points, columns)}).to_tuple()]
+def run_all(compiled: CompiledFile, points: np.ndarray) -> list[np.ndarray]:
+    """Every output of the file for one cloud, in the file's order."""
+    request = compiled.compiled.create_infer_request()  # one per call: requests are not shared across threads
+    columns = compiled.compiled.input(0).get_partial_shape()[1].get_length()  # the model's point columns (static)
+    outputs = request.infer({"points": as_points(points, columns)}).to_tuple()
+    return [np.asarray(t) for t in outputs[:compiled.file_outputs]]
 
 
 class OpenVinoBackend:

@@ -11,8 +11,9 @@ import onnx
 import pytest
 
 from tadp.bench.accuracy import matched_share
+from tadp.core.geometry import bev_iou
 from tadp.runtime.detector import Detector
-from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available
+from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available, voxelizer_kept_f32
 from support import FRAMES, load_frame
 
 needs_openvino = pytest.mark.skipif(not openvino_available(),
@@ -137,8 +138,40 @@ def test_openvino_bf16_finds_what_f32_finds(shipped_onnx, kitti_dir):
     reference = _detections(Detector(path, threads=2), clouds)
     bf16 = _detections(Detector(path, threads=2, runtime="openvino", precision="bf16"), clouds)
     matched, total = matched_share(reference, bf16)
-    # bf16 keeps ~3 significant digits: boxes near the score threshold may fall either side of it.
-    assert total >= 10 and matched / total >= 0.5, (matched, total)  # measured 11 of 17
+    # Measured: 27 of 27, scores within 0.0042, BEV IoU >= 0.946 (with the voxelizer in bf16: 18 of 27).
+    assert total >= 10 and matched == total, (matched, total)
+    for (ref_boxes, ref_scores, _), (boxes, scores, _) in zip(reference, bf16):
+        if len(ref_boxes):
+            iou = bev_iou(ref_boxes, boxes)
+            assert iou.max(axis=1).min() >= 0.9
+            np.testing.assert_allclose(scores[iou.argmax(axis=1)], ref_scores, atol=0.02)
+
+
+@needs_openvino
+def test_openvino_bf16_keeps_the_voxelizer_f32(shipped_onnx):
+    """Under bf16 every float operator of the voxelizer (the graph's head) runs in f32, and the added output
+    leaves the file's outputs where they were."""
+    import openvino as ov
+
+    path, _ = shipped_onnx
+    core = ov.Core()
+    model = core.read_model(str(path))
+    file_outputs = [o.get_any_name() for o in model.outputs]
+    kept = voxelizer_kept_f32(model)
+    assert len(kept) == 1, kept  # the voxel features
+    assert [o.get_any_name() for o in model.outputs[:len(file_outputs)]] == file_outputs
+    head, stack = set(), [model.outputs[-1].get_node().input_value(0).get_node()]
+    while stack:  # the kept tensor's ancestors
+        node = stack.pop()
+        if node.get_friendly_name() not in head:
+            head.add(node.get_friendly_name())
+            stack += [node.input_value(i).get_node() for i in range(node.get_input_size())]
+    compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "bf16", "INFERENCE_NUM_THREADS": 2})
+    precisions = {op.get_friendly_name(): op.get_rt_info()["runtimePrecision"].astype(str)
+                  for op in compiled.get_runtime_model().get_ordered_ops()}
+    ran = {name: precisions[name] for name in head if name in precisions}
+    assert len(ran) > 20 and "f32" in ran.values()
+    assert not [name for name, precision in ran.items() if precision == "bf16"]
 
 
 def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, shipped_int8_all, shipped_int8):
