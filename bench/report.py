@@ -42,6 +42,18 @@ def to_markdown(report: dict) -> str:
             cells = [f"{ms[cloud]:.0f} ({base[cloud] / ms[cloud]:.2f}x)" if cloud in base else f"{ms[cloud]:.0f}"
                      for ms in combos.values()]
             lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
+    if "openvino_stages" in report:
+        precisions = report["openvino_stages"]
+        lines += ["", "OpenVINO per stage (float32 file; ms, median of the node counters over the timed runs; "
+                      "onnxruntime's from the table above):", "",
+                  "| cloud | stage | onnxruntime f32 ms | " + " | ".join(f"openvino {p} ms" for p in precisions) + " |",
+                  "|---|---|---|" + "---|" * len(precisions)]
+        for cloud in next(iter(precisions.values()))["stage_ms"]:
+            for stage in STAGE_NAMES:
+                onnx_ms = report["clouds"].get(cloud, {}).get("onnx_stage_ms", {}).get(stage)
+                cells = [f"{p['stage_ms'][cloud][stage]:.1f}" for p in precisions.values()]
+                lines.append(f"| {cloud} | {stage} | {'-' if onnx_ms is None else f'{onnx_ms:.1f}'} | "
+                             + " | ".join(cells) + " |")
     if "service" in report:
         s = report["service"]
         lines += ["", f"Service (real uvicorn process, one frame per request, default settings; peak RSS "

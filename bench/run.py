@@ -5,7 +5,8 @@
   CPU kernels are wrong with more) and our ops in PyTorch;
 * FLOPs per stage and achieved GFLOP/s against this machine's fp32 GEMM peak, measured in the same run;
 * cost against the work: full sweeps range-cropped to 5k..120k points, with active voxels;
-* the file x runtime x precision: float32 and int8 files on onnxruntime and OpenVINO (f32, bf16), end to end;
+* the file x runtime x precision: float32 and int8 files on onnxruntime and OpenVINO (f32, bf16), end to end, and
+  the float32 file on OpenVINO per stage (its node counters, :mod:`tadp.bench.openvino_profile`);
 * the service: latency percentiles and requests per second at 1, 2 and 4 concurrent clients against a real
   uvicorn process, and its peak resident memory.
 
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .load import serve_and_load
+from .openvino_profile import openvino_stage_worker
 from .peak import gemm_peak
 from .profile import onnx_worker
 from .report import to_markdown
@@ -76,7 +78,12 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
         with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
             onnx_times = pool.submit(onnx_worker, production, profiling, clouds, threads, repeat).result()
             if runtimes:
+                from tadp.runtime.openvino_backend import openvino_available
+
                 report["runtimes"] = pool.submit(runtime_worker, files, frames, threads, repeat).result()
+                if openvino_available():
+                    report["openvino_stages"] = pool.submit(openvino_stage_worker, profiling, frames, threads,
+                                                            repeat).result()
 
         rows = {}
         for name, points in clouds.items():

@@ -158,8 +158,10 @@ class CompiledFile:
     file_outputs: int
 
 
-def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32") -> CompiledFile:
-    """The ONNX file compiled by OpenVINO for the CPU, its contract checked first."""
+def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str = "f32",
+                    profile: bool = False) -> CompiledFile:
+    """The ONNX file compiled by OpenVINO for the CPU, its contract checked first. ``profile``: per-node timings
+    (OpenVINO's ``PERF_COUNT``, read from a request's ``profiling_info``; :mod:`tadp.bench.openvino_profile`)."""
     if precision not in OPENVINO_PRECISIONS:
         raise ValueError(f"OpenVINO precision must be one of {OPENVINO_PRECISIONS}, got {precision!r}")
     try:
@@ -176,6 +178,8 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
     if threads:
         config["INFERENCE_NUM_THREADS"] = int(threads)
+    if profile:
+        config["PERF_COUNT"] = True
     return CompiledFile(core.compile_model(model, "CPU", config), file_outputs)
 
 

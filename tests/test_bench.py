@@ -37,9 +37,18 @@ def test_quick_benchmark(kitti_dir):
         expected |= {f"{f} openvino {p}" for f in ("fp32", "int8") for p in ("f32", "bf16")}
     assert set(report["runtimes"]) == expected
     assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
+    if openvino_available():  # OpenVINO's node counters, every node attributed to a stage
+        assert set(report["openvino_stages"]) == {"f32", "bf16"}
+        for precision, stages in report["openvino_stages"].items():
+            per_stage = stages["stage_ms"]["KITTI 000008"]
+            assert set(per_stage) == set(STAGES) and per_stage["index maps"] > 0 and per_stage["neck"] > 0
+            assert stages["unattributed_ms"]["KITTI 000008"] <= 0.02 * sum(per_stage.values())
+            ms = report["runtimes"][f"fp32 openvino {precision}"]["KITTI 000008"]
+            assert 0.3 * ms < sum(per_stage.values()) < 3 * ms
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "int8 onnxruntime f32" in table
+    assert ("openvino bf16 ms" in table) == openvino_available()
 
 
 def test_both_gemm_forms_compute_the_sparse_convolution():

@@ -1,0 +1,96 @@
+"""OpenVINO timings per stage: its per-node counters (``PERF_COUNT``) on the unsimplified copy of the graph, each
+node of the graph OpenVINO runs attributed to a row of :data:`tadp.core.stages.STAGES`.
+
+OpenVINO fuses and renames what it compiles: a node it runs lists the file's nodes it was made of
+(``originalLayersNames``), and a node of its own making (a layout reorder, a constant, a shape computation) takes the
+stage of what feeds it, else of what it feeds, as :func:`tadp.bench.profile.stage_of_optimized_nodes` does for
+onnxruntime. Run it in a spawned process that does no torch compute (see :mod:`tadp.bench.profile`)."""
+
+from __future__ import annotations
+
+import statistics
+
+import numpy as np
+
+from tadp.core.stages import STAGE_NAMES, stage_of_stack
+
+__all__ = ["stage_of_compiled_nodes", "openvino_stage_worker"]
+
+
+def _stage_of_file_nodes(profiling: str) -> dict[str, str]:
+    """Stage of every node and every tensor of the file, from the exporter's stack traces."""
+    import onnx
+
+    stages = {}
+    for node in onnx.load(profiling, load_external_data=False).graph.node:
+        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
+        stage = stage_of_stack(stack)
+        for name in (node.name, *node.output):
+            stages[name] = stage
+    return stages
+
+
+def stage_of_compiled_nodes(runtime_model, stage_of_file_node: dict[str, str]) -> dict[str, str]:
+    """Stage of every node of OpenVINO's runtime model (``CompiledModel.get_runtime_model()``) by friendly name."""
+    ops = list(runtime_model.get_ordered_ops())
+    resolved: dict[str, str] = {}
+    for op in ops:
+        info = op.get_rt_info()
+        names = [op.get_friendly_name()]
+        if "originalLayersNames" in info:
+            names += [n for n in info["originalLayersNames"].astype(str).split(",") if n]
+        stage = next((stage_of_file_node[n] for n in names if n in stage_of_file_node), None)
+        if stage is not None:
+            resolved[op.get_friendly_name()] = stage
+    consumers: dict[str, list] = {}
+    for op in ops:
+        for i in range(op.get_input_size()):
+            consumers.setdefault(op.input_value(i).get_node().get_friendly_name(), []).append(op)
+    for _ in range(8):  # chains of OpenVINO's own nodes (reorder -> reshape -> reorder)
+        changed = False
+        for op in ops:
+            name = op.get_friendly_name()
+            if name in resolved:
+                continue
+            feeding = [op.input_value(i).get_node().get_friendly_name() for i in range(op.get_input_size())]
+            fed = [c.get_friendly_name() for c in consumers.get(name, [])]
+            stage = next((resolved[n] for n in feeding + fed if n in resolved), None)
+            if stage is not None:
+                resolved[name] = stage
+                changed = True
+        if not changed:
+            break
+    return resolved
+
+
+def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads: int, repeat: int,
+                          precisions=("f32", "bf16")) -> dict:
+    """``{precision: {"stage_ms": {cloud: {stage: ms}}, "unattributed_ms": {cloud: ms}}}``: the median over
+    ``repeat`` runs after one warm-up of each stage's summed node time."""
+    from tadp.runtime.openvino_backend import compile_for_cpu
+
+    stage_of_file_node = _stage_of_file_nodes(profiling)
+    out: dict = {}
+    for precision in precisions:
+        compiled = compile_for_cpu(profiling, threads, precision, profile=True).compiled
+        stage_of_node = stage_of_compiled_nodes(compiled.get_runtime_model(), stage_of_file_node)
+        request = compiled.create_infer_request()
+        result = {"stage_ms": {}, "unattributed_ms": {}}
+        for name, points in clouds.items():
+            request.infer({"points": points})  # warm-up
+            runs = []
+            for _ in range(repeat):
+                request.infer({"points": points})
+                totals, unattributed = dict.fromkeys(STAGE_NAMES, 0.0), 0.0
+                for node in request.profiling_info:
+                    ms = node.real_time.total_seconds() * 1e3
+                    stage = stage_of_node.get(node.node_name)
+                    if stage is None:
+                        unattributed += ms
+                    else:
+                        totals[stage] += ms
+                runs.append((totals, unattributed))
+            result["stage_ms"][name] = {s: statistics.median(r[0][s] for r in runs) for s in STAGE_NAMES}
+            result["unattributed_ms"][name] = statistics.median(r[1] for r in runs)
+        out[precision] = result
+    return out
