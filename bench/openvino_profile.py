@@ -12,22 +12,11 @@ import statistics
 
 import numpy as np
 
-from tadp.core.stages import STAGE_NAMES, stage_of_stack
+from tadp.core.stages import STAGE_NAMES
+
+from .profile import stage_of_file_nodes
 
 __all__ = ["stage_of_compiled_nodes", "openvino_stage_worker"]
-
-
-def _stage_of_file_nodes(profiling: str) -> dict[str, str]:
-    """Stage of every node and every tensor of the file, from the exporter's stack traces."""
-    import onnx
-
-    stages = {}
-    for node in onnx.load(profiling, load_external_data=False).graph.node:
-        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
-        stage = stage_of_stack(stack)
-        for name in (node.name, *node.output):
-            stages[name] = stage
-    return stages
 
 
 def stage_of_compiled_nodes(runtime_model, stage_of_file_node: dict[str, str]) -> dict[str, str]:
@@ -67,9 +56,12 @@ def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads
                           precisions=("f32", "bf16")) -> dict:
     """``{precision: {"stage_ms": {cloud: {stage: ms}}, "unattributed_ms": {cloud: ms}}}``: the median over
     ``repeat`` runs after one warm-up of each stage's summed node time."""
+    import onnx
+
     from tadp.runtime.openvino_backend import compile_for_cpu
 
-    stage_of_file_node = _stage_of_file_nodes(profiling)
+    of_node, of_tensor = stage_of_file_nodes(onnx.load(profiling, load_external_data=False))
+    stage_of_file_node = {**of_tensor, **of_node}
     out: dict = {}
     for precision in precisions:
         compiled = compile_for_cpu(profiling, threads, precision, profile=True).compiled

@@ -16,7 +16,19 @@ from tadp.runtime.session import create_session
 
 from .timing import median_ms
 
-__all__ = ["onnx_worker"]
+__all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes"]
+
+
+def stage_of_file_nodes(original) -> tuple[dict[str, str], dict[str, str]]:
+    """Stage of every node of the exported graph (by name) and of every tensor (by its producer), from the
+    exporter's stack traces."""
+    stage_of_node, stage_of_tensor = {}, {}
+    for node in original.graph.node:
+        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
+        stage_of_node[node.name] = stage_of_stack(stack)
+        for tensor in node.output:
+            stage_of_tensor[tensor] = stage_of_node[node.name]
+    return stage_of_node, stage_of_tensor
 
 
 def stage_of_optimized_nodes(original, optimized) -> dict[str, str]:
@@ -29,12 +41,7 @@ def stage_of_optimized_nodes(original, optimized) -> dict[str, str]:
     its outputs (``_nchwc`` removed),
     else of what feeds it in the optimised graph (a layout reorder in front of a convolution, of the
     convolution it feeds). Without this, every renamed node would land in one bucket."""
-    stage_of_node, stage_of_tensor = {}, {}
-    for node in original.graph.node:
-        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
-        stage_of_node[node.name] = stage_of_stack(stack)
-        for tensor in node.output:
-            stage_of_tensor[tensor] = stage_of_node[node.name]
+    stage_of_node, stage_of_tensor = stage_of_file_nodes(original)
     resolved: dict[str, str] = {}
     for node in optimized.graph.node:
         if node.name in stage_of_node:
