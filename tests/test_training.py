@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,9 @@ import torch
 
 from tadp.models.training.dataset import KittiDataset, augment
 from tadp.models.training.losses import focal_loss, iou_loss, sine_difference, smooth_l1
-from tadp.models.training.synth import generate_frame, write_dataset
+from tadp.models.training.synth import (SYNTH_VERSION, _DIRECTIONS, _cast_box, _porous, _scene, generate_frame,
+                                         primitive, write_dataset)
+from tadp.core.geometry import bev_overlap
 from tadp.models.training.targets import assign_targets, direction_targets
 from tadp.core.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels
 from support import FRAMES, load_frame
@@ -98,6 +101,46 @@ def test_occlusion_level_follows_visibility():
     assert found
 
 
+def test_porous_primitive_passes_some_rays_and_scatters_the_rest():
+    """A solid 2 m cube 9 m ahead returns its front face; porous at 0.8, 48 % of its rays pass through and the
+    others return from anywhere in the first 80 % of their chord."""
+    cube = primitive(10.0, 0.0, -0.5, 2.0, 2.0, 2.0, 0.0, 0.3, porosity=0.8)
+    columns, t, hit, chord = _cast_box(cube)
+    forward = _DIRECTIONS[:, columns, 0]
+    assert hit.sum() > 300
+    np.testing.assert_allclose((t * forward)[hit], 9.0, atol=1e-9)  # every ray enters through the front face
+    assert np.all(chord[hit] > 0) and np.all(chord[hit] <= 2 * math.sqrt(3) + 1e-9) and np.all(chord[~hit] == 0)
+    depth, kept = _porous(t, hit, chord, 0.8, np.random.default_rng(0))
+    assert not np.any(kept & ~hit) and np.all(np.isinf(depth[~kept]))
+    assert abs((hit.sum() - kept.sum()) / hit.sum() - 0.48) < 0.05
+    share = (depth[kept] - t[kept]) / (0.8 * chord[kept])  # uniform on [0, 1], not a surface
+    assert share.min() >= 0 and share.max() <= 1 + 1e-9
+    assert abs(share.mean() - 0.5) < 0.03 and abs(share.std() - 1 / math.sqrt(12)) < 0.02
+    solid_depth, solid_kept = _porous(t, hit, chord, 0.0, np.random.default_rng(0))
+    assert np.array_equal(solid_kept, hit) and np.array_equal(solid_depth[hit], t[hit])
+
+
+def test_hard_negatives_stand_clear_of_labelled_objects_and_are_car_sized():
+    """Hedges, low walls, furniture and car-sized boxes never overlap a labelled object in bird's-eye view (a
+    negative inside a car's box would teach the wrong thing), and car-sized ones are among them."""
+    counts, car_sized = [], 0
+    for seed in range(12):
+        _, objects, static, negatives = _scene(np.random.default_rng(seed))
+        counts.append(len(negatives))
+        parts = np.stack([static[i][:7] for i in negatives])
+        car_sized += int(np.sum((parts[:, 3] >= 2.0) & (parts[:, 4] >= 1.4) & (parts[:, 5] >= 0.4)
+                                & (parts[:, 5] <= 2.6)))
+        if objects:
+            assert bev_overlap(parts, np.stack([o.box for o in objects])).max() == 0
+    assert np.mean(counts) > 10 and car_sized >= 6
+
+
+def test_generator_fills_streets_like_kitti_not_like_a_car_park():
+    """Labelled cars per frame: KITTI's 7,481 training frames have 3.8; version 3 of the generator had 10.9."""
+    cars = [sum(o.type == "Car" for o in generate_frame(seed)[1]) for seed in range(500, 530)]
+    assert 3.0 <= np.mean(cars) <= 9.0 and min(cars) < 4
+
+
 def test_augmentation_moves_points_and_boxes_together(kitti_dir):
     sample = KittiDataset(kitti_dir, ["000008"])[0]
     moved = augment(sample, np.random.default_rng(0))
@@ -156,7 +199,12 @@ def test_tiny_training_loss_falls(tmp_path):
     config.epochs = 13
     train("tiny", tmp_path / "data", tmp_path / "run", config, resume=True, progress=False, log=logs.append)
     assert any("resumed" in line for line in logs)
-    assert json.loads(last.with_suffix(".json").read_text())["step"] == 26
+    resumed = json.loads(last.with_suffix(".json").read_text())
+    assert resumed["step"] == 26
+    # Each part of the run names the data it trained on, so a log that spans a data change says so.
+    source = f"tadp synth generator version {SYNTH_VERSION}, seed 11, frames 4"
+    assert resumed["data_source"] == source and resumed["configs"][-1]["data_source"] == source
+    assert resumed["configs"][-1]["from_step"] == 24
     # The loss falls: compare the first and last recorded losses on the same frames, eval mode.
     from tadp.models import build_model
     from tadp.models.training.dataset import KittiDataset
@@ -183,25 +231,34 @@ def _synthetic_batch(tmp_path, frames=2):
 
 def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
     """The shipped preset under bf16 autocast (channels-last 2-D part): float32 head maps, finite losses within
-    a few per cent of the fp32 losses from the same weights on the same batch, and finite gradients."""
+    a few per cent of the fp32 losses from the same weights on the same batch, and finite gradients.
+
+    The comparison uses the shipped weights, where resumed training runs: at a random initialisation the
+    logits sit near ties and a batch of 8 positives puts bf16's direction loss 10-25 % from fp32's (the
+    from-scratch loss curves are compared over 150 steps in the README); there only finiteness is checked."""
     from tadp.models import build_model
+    from tadp.models.training.losses import LossWeights
     from tadp.models.training.train import dense_channels_last, compute_losses
 
+    checkpoint = Path(__file__).resolve().parents[1] / "checkpoints" / "tadp_lite_kitti_car.safetensors"
     samples = _synthetic_batch(tmp_path)
     clouds = [torch.from_numpy(s.points) for s in samples]
-    model = build_model("tadp_lite_kitti_car", seed=0).train()
-    reference = compute_losses(model, model(clouds), samples, model_weights := __import__(
-        "tadp.models.training.losses", fromlist=["LossWeights"]).LossWeights())
-    dense_channels_last(model)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        maps = model(clouds, memory_format=torch.channels_last)
-    assert all(t.dtype == torch.float32 for t in (maps.cls_probs, maps.box, maps.dir, maps.iou))
-    losses = compute_losses(model, maps, samples, model_weights)
-    for key in ("cls", "box", "dir", "iou", "giou", "total"):
-        assert torch.isfinite(losses[key]), key
-        assert abs(losses[key].item() - reference[key].item()) <= 0.05 * abs(reference[key].item()) + 1e-3, key
-    losses["total"].backward()
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    weights = LossWeights()
+    for model, compared in ((build_model("tadp_lite_kitti_car", checkpoint), True),
+                            (build_model("tadp_lite_kitti_car", seed=0), False)):
+        model.train()
+        reference = compute_losses(model, model(clouds), samples, weights)
+        dense_channels_last(model)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            maps = model(clouds, memory_format=torch.channels_last)
+        assert all(t.dtype == torch.float32 for t in (maps.cls_probs, maps.box, maps.dir, maps.iou))
+        losses = compute_losses(model, maps, samples, weights)
+        for key in ("cls", "box", "dir", "iou", "giou", "total"):
+            assert torch.isfinite(losses[key]), key
+            if compared:
+                assert abs(losses[key].item() - reference[key].item()) <= 0.05 * abs(reference[key].item()) + 1e-3, key
+        losses["total"].backward()
+        assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
 def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):

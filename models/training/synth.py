@@ -2,10 +2,12 @@
 
 A 64-beam spinning LiDAR with HDL-64E geometry (two blocks of 32 lasers, +2 to -8.33 and -8.83 to -24.9
 degrees; mounted 1.73 m above the road; 0.14 degree azimuth step over the front half-turn) is ray-cast against a
-street: a gently sloped road, kerbs and sidewalks, building walls, poles, trees and bushes, parked rows and
-traffic of cars built from a body, a cabin and four wheels (rays pass under the body between the wheels),
-vans, pedestrians and cyclists. Range noise, dropout (more at range and on glass) and intensity per material
-follow. Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
+street: a gently sloped road, kerbs and sidewalks, building walls with pillars, steps and bays, poles, trees,
+bushes, hedges, low walls, fences, grass verges, street furniture (bins, cabinets, benches, bus shelters) and
+unlabelled car-sized boxes (skips, containers, trailers, kiosks), parked rows and traffic of cars built from a
+body, a cabin and four wheels (rays pass under the body between the wheels), vans, pedestrians and cyclists.
+Foliage is porous: a ray may pass through it or stop anywhere inside it, so it returns a volume of scattered
+points, not a surface. Range noise, dropout (more at range and on glass) and intensity per material follow. Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
 from its projection into image 2 with the real KITTI calibration of the 2011_09_26 drive.
 
 Everything is vectorised over rays; each box is tested only against the azimuth columns it spans.
@@ -26,7 +28,9 @@ __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_datase
 
 # 2: a car is labelled by the points inside its box as read back from the label file.
 # 3: the azimuth step and the ground's reflectance measured against real KITTI scans (``tadp scan-stats``).
-SYNTH_VERSION = "3"
+# 4: hard negatives of a car's size and height (hedges, low walls, fences, street furniture, containers, facade
+#    pillars and bays) and porous foliage, so that clutter is not only walls, poles and solid boxes.
+SYNTH_VERSION = "4"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
 
@@ -51,11 +55,18 @@ AZIMUTHS = np.arange(-math.pi / 2, math.pi / 2, AZIMUTH_STEP)
 @dataclass
 class SceneObject:
     """A labelled object: its label box (LiDAR frame, ``x, y, z, l, w, h, yaw``) and the primitive boxes it is
-    built from (each ``[x, y, z, l, w, h, yaw, reflectance, glass]``)."""
+    built from (each ``[x, y, z, l, w, h, yaw, reflectance, glass, porosity]``, see :func:`primitive`)."""
 
     kind: str  # Car, Van, Pedestrian, Cyclist, or clutter
     box: np.ndarray
     parts: list = field(default_factory=list)
+
+
+def primitive(x, y, z, l, w, h, yaw, reflectance, glass=0.0, porosity=0.0) -> np.ndarray:
+    """One ray-cast box: centre ``x, y, z``, size ``l, w, h``, heading ``yaw`` (LiDAR frame), the reflectance it
+    returns, ``glass`` (extra dropout of its returns) and ``porosity`` in [0, 1]: the chance that a ray passes
+    through it untouched and, for a ray it stops, how far into it (as a share of the chord) the return may lie."""
+    return np.array([x, y, z, l, w, h, yaw, reflectance, glass, porosity], dtype=np.float64)
 
 
 def _car_parts(box: np.ndarray, rng: np.random.Generator, van: bool) -> list:
@@ -65,8 +76,8 @@ def _car_parts(box: np.ndarray, rng: np.random.Generator, van: bool) -> list:
     paint = rng.uniform(0.04, 0.6)
 
     def part(dx, dy, z0, z1, pl, pw, reflect, glass=0.0):
-        return np.array([x + dx * c - dy * s, y + dx * s + dy * c, bottom + (z0 + z1) / 2, pl, pw, z1 - z0, yaw,
-                         reflect, glass])
+        return primitive(x + dx * c - dy * s, y + dx * s + dy * c, bottom + (z0 + z1) / 2, pl, pw, z1 - z0, yaw,
+                         reflect, glass)
 
     clearance = rng.uniform(0.22, 0.32)
     wheel = rng.uniform(0.58, 0.68)
@@ -87,17 +98,17 @@ def _person_parts(box: np.ndarray, rng: np.random.Generator) -> list:
     x, y, z, l, w, h, yaw = box
     bottom = z - h / 2
     reflect = rng.uniform(0.1, 0.5)
-    legs = np.array([x, y, bottom + 0.45 * h / 2, l * 0.6, w * 0.8, 0.45 * h, yaw, reflect, 0])
-    torso = np.array([x, y, bottom + 0.45 * h + 0.4 * h / 2, l, w, 0.4 * h, yaw, reflect, 0])
-    head = np.array([x, y, bottom + 0.85 * h + 0.15 * h / 2, 0.22, 0.2, 0.15 * h, yaw, rng.uniform(0.1, 0.3), 0])
+    legs = primitive(x, y, bottom + 0.45 * h / 2, l * 0.6, w * 0.8, 0.45 * h, yaw, reflect)
+    torso = primitive(x, y, bottom + 0.45 * h + 0.4 * h / 2, l, w, 0.4 * h, yaw, reflect)
+    head = primitive(x, y, bottom + 0.85 * h + 0.15 * h / 2, 0.22, 0.2, 0.15 * h, yaw, rng.uniform(0.1, 0.3))
     return [legs, torso, head]
 
 
 def _cyclist_parts(box: np.ndarray, rng: np.random.Generator) -> list:
     x, y, z, l, w, h, yaw = box
     bottom = z - h / 2
-    bike = np.array([x, y, bottom + 0.5, l, 0.12, 1.0, yaw, rng.uniform(0.2, 0.6), 0])
-    rider = np.array([x, y, bottom + 1.0 + (h - 1.0) / 2, 0.5, w, h - 1.0, yaw, rng.uniform(0.1, 0.5), 0])
+    bike = primitive(x, y, bottom + 0.5, l, 0.12, 1.0, yaw, rng.uniform(0.2, 0.6))
+    rider = primitive(x, y, bottom + 1.0 + (h - 1.0) / 2, 0.5, w, h - 1.0, yaw, rng.uniform(0.1, 0.5))
     return [bike, rider]
 
 
@@ -129,11 +140,14 @@ def _free(candidate: np.ndarray, placed: list[np.ndarray], margin: float = 0.3) 
     return True
 
 
-def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[np.ndarray]]:
+def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[np.ndarray], list[int]]:
+    """The street, its labelled objects, its unlabelled primitives, and which of those (indices) are the hard
+    negatives placed clear of every labelled object."""
     street = _Street(rng)
     objects: list[SceneObject] = []
     placed: list[np.ndarray] = []
     static: list[np.ndarray] = []  # clutter primitives, unlabelled
+    negatives: list[int] = []
 
     def add(kind, along, across, l, w, h, yaw):
         x, y = street.to_world(along, across)
@@ -154,26 +168,29 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
         return (np.clip(rng.normal(3.88, 0.43), 3.0, 5.2), np.clip(rng.normal(1.63, 0.10), 1.4, 1.95),
                 np.clip(rng.normal(1.53, 0.14), 1.3, 1.9))
 
-    # Parked rows along both kerbs, parallel or (sometimes) perpendicular.
+    # Parked rows along both kerbs, parallel or (sometimes) perpendicular, each as full as its street: version 3
+    # filled three quarters of every slot (10.9 labelled cars per frame, against 3.8 in KITTI's 7,481 training
+    # frames and 1.6 in the 7 real frames here).
     for side in (-1, 1):
         perpendicular = rng.random() < 0.2
+        occupancy = rng.uniform(0.05, 0.75)
         along = rng.uniform(-5, 8)
         while along < 75:
             van = rng.random() < 0.08
             l, w, h = car_size(van)
-            if rng.random() < 0.75:
+            if rng.random() < occupancy:
                 across = side * (street.half_width - (l if perpendicular else w) / 2 - rng.uniform(0.1, 0.5))
                 yaw = (math.pi / 2 if perpendicular else 0.0) + rng.normal(0, 0.06) + (math.pi if rng.random() < 0.3 else 0)
                 add("Van" if van else "Car", along, across, l, w, h, yaw)
             along += (w if perpendicular else l) + rng.uniform(0.5, 6.0 if rng.random() < 0.7 else 15.0)
     # Traffic in two lanes each way.
-    for _ in range(rng.integers(0, 7)):
+    for _ in range(rng.integers(0, 5)):
         lane = rng.choice([-1, 1]) * rng.uniform(0.5, 0.75) * street.half_width
         l, w, h = car_size(rng.random() < 0.05)
         yaw = (0.0 if lane < 0 else math.pi) + rng.normal(0, 0.05)
         add("Car", rng.uniform(4, 72), lane, l, w, h, yaw)
     # Cars at any heading: driveways, a car park, a crossing street.
-    for _ in range(rng.integers(0, 5)):
+    for _ in range(rng.integers(0, 4)):
         l, w, h = car_size()
         add("Car", rng.uniform(5, 65), rng.choice([-1, 1]) * rng.uniform(street.half_width + 1.5,
                                                                          street.half_width + 14), l, w, h,
@@ -185,42 +202,125 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
         add("Cyclist", rng.uniform(5, 50), rng.choice([-1, 1]) * (street.half_width - rng.uniform(0.4, 1.0)),
             rng.uniform(1.5, 1.9), rng.uniform(0.5, 0.7), rng.uniform(1.6, 1.85), rng.choice([0.0, math.pi]))
 
-    # Clutter: kerbs and sidewalks, walls with gaps, poles, trees, bushes.
+    # Clutter, unlabelled: kerbs and sidewalks, walls with gaps and facade features, poles, trees, bushes, and the
+    # hard negatives of a car's size and height that real streets are full of.
+    def clutter(along, across, l, w, h, yaw, reflect, glass=0.0, porosity=0.0, lift=0.0, margin=0.3):
+        """Place one primitive in street coordinates, standing on the road or the sidewalk, unless it would touch
+        a labelled object (a hard negative must not hide inside a car's box)."""
+        x, y = street.to_world(along, across)
+        z = street.ground_z(x, y) + (street.kerb if abs(across) > street.half_width else 0.0) + lift + h / 2
+        part = primitive(x, y, z, l, w, h, yaw + street.heading, reflect, glass, porosity)
+        if np.hypot(x, y) < 3.0 or not _free(part, placed, margin):
+            return
+        negatives.append(len(static))
+        static.append(part)
+
+    def boundary_run(side, along, length, depth, kind):
+        """A hedge, low wall or fence along the back of the sidewalk, in pieces of 1.5-4 m."""
+        width, height = {"hedge": (rng.uniform(0.5, 1.4), rng.uniform(0.8, 2.0)),
+                         "wall": (rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.5)),
+                         "fence": (rng.uniform(0.05, 0.15), rng.uniform(0.9, 2.0))}[kind]
+        reflect = rng.uniform(0.08, 0.35) if kind == "hedge" else rng.uniform(0.15, 0.6)
+        end = along + length
+        while along < end:
+            piece = min(rng.uniform(1.5, 4.0), end - along)
+            h = max(height + (rng.normal(0, 0.12) if kind == "hedge" else 0.0), 0.3)
+            porosity = (rng.uniform(0.5, 0.9) if kind == "hedge" else rng.uniform(0.5, 0.8) if kind == "fence"
+                        else 0.0)
+            clutter(along + piece / 2, side * (depth - width / 2), piece, width, h, rng.normal(0, 0.02), reflect,
+                    porosity=porosity, margin=0.1)
+            along += piece
+
     for side in (-1, 1):
         across = side * (street.half_width + street.sidewalk / 2)
         x, y = street.to_world(40, across)
         z = street.ground_z(x, y) + street.kerb / 2
-        static.append(np.array([x, y, z, 200, street.sidewalk, street.kerb, street.heading, 0.3, 0]))
+        static.append(primitive(x, y, z, 200, street.sidewalk, street.kerb, street.heading, 0.3))
+        back = street.half_width + street.sidewalk
+        if rng.random() < 0.4:  # a grass verge between the sidewalk and the buildings
+            verge = rng.uniform(1.0, 5.0)
+            x, y = street.to_world(40, side * (back + verge / 2))
+            height = rng.uniform(0.05, 0.35)
+            static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 200, verge, height, street.heading,
+                                    rng.uniform(0.2, 0.5), porosity=0.9))
         along = rng.uniform(-10, 5)
         while along < 90:
             length = rng.uniform(4, 30)
             if rng.random() < 0.8:
-                depth_off = street.half_width + street.sidewalk + rng.uniform(0.2, 6)
+                depth_off = back + rng.uniform(0.2, 6)
                 height = rng.uniform(2.5, 10)
                 x, y = street.to_world(along + length / 2, side * depth_off)
-                static.append(np.array([x, y, street.ground_z(x, y) + height / 2, length, 0.4, height,
-                                        street.heading, rng.uniform(0.15, 0.5), 0]))
+                static.append(primitive(x, y, street.ground_z(x, y) + height / 2, length, 0.4, height,
+                                        street.heading, rng.uniform(0.15, 0.5)))
+                # Pillars, steps, bays and porches in front of the facade: car-height edges near the ground.
+                for _ in range(rng.integers(0, 5) if rng.random() < 0.6 else 0):
+                    deep, long_ = rng.uniform(0.3, 1.5), rng.uniform(0.3, 4.0)
+                    clutter(along + rng.uniform(0, length), side * (depth_off - 0.2 - deep / 2), long_, deep,
+                            rng.uniform(0.2, 3.5), 0.0, rng.uniform(0.1, 0.5), margin=0.1)
             along += length + rng.uniform(0, 8)
+        along = rng.uniform(-5, 10)
+        while along < 80:  # the sidewalk's back edge: open, or hedges, low walls and fences
+            length = rng.uniform(3, 20)
+            kind = rng.choice(["open", "hedge", "wall", "fence"], p=[0.35, 0.3, 0.2, 0.15])
+            if kind != "open":
+                boundary_run(side, along, length, back, kind)
+            along += length + rng.uniform(0, 6)
         for along in np.arange(rng.uniform(0, 15), 80, rng.uniform(12, 30)):
             x, y = street.to_world(along, side * (street.half_width + 0.4))
             height = rng.uniform(3, 7)
-            static.append(np.array([x, y, street.ground_z(x, y) + height / 2, 0.2, 0.2, height, 0,
-                                    rng.uniform(0.3, 0.7), 0]))
+            static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 0.2, 0.2, height, 0,
+                                    rng.uniform(0.3, 0.7)))
         for _ in range(rng.integers(0, 8)):
             along = rng.uniform(0, 70)
             x, y = street.to_world(along, side * (street.half_width + rng.uniform(0.8, street.sidewalk)))
-            if rng.random() < 0.5:  # tree: trunk and crown
-                static.append(np.array([x, y, street.ground_z(x, y) + 1.25, 0.3, 0.3, 2.5, 0, 0.25, 0]))
+            if rng.random() < 0.5:  # tree: trunk and a porous crown
+                trunk = rng.uniform(0.2, 0.6)
+                static.append(primitive(x, y, street.ground_z(x, y) + 1.25, trunk, trunk, 2.5, 0, 0.25))
                 size = rng.uniform(2, 4)
-                static.append(np.array([x, y, street.ground_z(x, y) + 2.5 + size / 2, size, size, size,
-                                        rng.uniform(0, 1), rng.uniform(0.1, 0.4), 0.6]))
-            else:  # bush: a few small boxes
+                static.append(primitive(x, y, street.ground_z(x, y) + 2.5 + size / 2, size, size, size,
+                                        rng.uniform(0, 1), rng.uniform(0.1, 0.4), 0.6, rng.uniform(0.5, 0.8)))
+            else:  # bush: a few small porous boxes
                 for _ in range(rng.integers(2, 5)):
                     size = rng.uniform(0.5, 1.4)
-                    static.append(np.array([x + rng.normal(0, 0.6), y + rng.normal(0, 0.6),
+                    static.append(primitive(x + rng.normal(0, 0.6), y + rng.normal(0, 0.6),
                                             street.ground_z(x, y) + size / 2, size, size, size, rng.uniform(0, 1),
-                                            rng.uniform(0.1, 0.4), 0.4]))
-    return street, objects, static
+                                            rng.uniform(0.1, 0.4), 0.4, rng.uniform(0.4, 0.8)))
+        # Street furniture on the sidewalk.
+        for _ in range(rng.integers(0, 6)):
+            along = rng.uniform(2, 60)
+            across = side * (street.half_width + rng.uniform(0.3, max(street.sidewalk - 0.3, 0.4)))
+            kind = rng.choice(["bin", "cabinet", "bench", "shelter"], p=[0.35, 0.3, 0.25, 0.1])
+            if kind == "bin":
+                clutter(along, across, rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.8), rng.uniform(0.9, 1.3), 0.0,
+                        rng.uniform(0.1, 0.6))
+            elif kind == "cabinet":
+                clutter(along, across, rng.uniform(0.6, 1.5), rng.uniform(0.3, 0.7), rng.uniform(1.0, 1.7), 0.0,
+                        rng.uniform(0.2, 0.7))
+            elif kind == "bench":
+                length, reflect = rng.uniform(1.5, 2.5), rng.uniform(0.1, 0.5)
+                clutter(along, across, length, 0.6, 0.08, 0.0, reflect, lift=0.42)
+                clutter(along, across + side * 0.3, length, 0.08, 0.45, 0.0, reflect, lift=0.5, margin=0.0)
+            else:  # bus shelter: a roof on glass walls
+                length, deep, height = rng.uniform(3, 6), rng.uniform(1.3, 2.0), rng.uniform(2.3, 2.6)
+                clutter(along, across, length, deep, 0.1, 0.0, rng.uniform(0.2, 0.5), lift=height)
+                clutter(along, across + side * deep / 2, length, 0.05, height, 0.0, 0.1, glass=0.6, margin=0.0)
+                for end in (-1, 1):
+                    clutter(along + end * length / 2, across, 0.05, deep, height, 0.0, 0.1, glass=0.6, margin=0.0)
+    # Car-sized boxes that are not cars: skips, containers, trailers (rays pass under them), kiosks; in the
+    # parked rows or off the street at any heading.
+    for _ in range(rng.integers(0, 4)):
+        side = rng.choice([-1, 1])
+        kind = rng.choice(["container", "trailer", "kiosk"], p=[0.45, 0.35, 0.2])
+        l, w, h, lift = {"container": (rng.uniform(2.0, 6.1), rng.uniform(1.6, 2.5), rng.uniform(0.9, 2.6), 0.0),
+                         "trailer": (rng.uniform(2.0, 4.5), rng.uniform(1.4, 2.1), rng.uniform(0.4, 1.6),
+                                     rng.uniform(0.35, 0.6)),
+                         "kiosk": (rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.5), rng.uniform(2.0, 2.8), 0.0)}[kind]
+        if rng.random() < 0.4:
+            across, yaw = side * (street.half_width - w / 2 - rng.uniform(0.1, 0.5)), rng.normal(0, 0.05)
+        else:
+            across, yaw = side * rng.uniform(street.half_width + 1.5, street.half_width + 14), rng.uniform(-math.pi, math.pi)
+        clutter(rng.uniform(4, 60), across, l, w, h, yaw, rng.uniform(0.1, 0.6), lift=lift)
+    return street, objects, static, negatives
 
 
 def _ray_directions() -> np.ndarray:
@@ -232,16 +332,17 @@ def _ray_directions() -> np.ndarray:
 _DIRECTIONS = _ray_directions()
 
 
-def _cast_box(part: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _cast_box(part: np.ndarray) -> tuple[slice, np.ndarray, np.ndarray, np.ndarray]:
     """Hit distances of the rays through one oriented box, restricted to the azimuth columns it spans.
 
-    Returns the column slice and, for those columns, the hit distance (inf where missed)."""
+    Returns the column slice and, for those columns (each ``[64, columns]``), the entry distance (inf where
+    missed), whether the ray hits, and the chord length inside the box (0 where missed)."""
     x, y, z, l, w, h, yaw = part[:7]
     c, s = math.cos(yaw), math.sin(yaw)
     corners = np.array([[x + dx * c - dy * s, y + dx * s + dy * c] for dx in (-l / 2, l / 2) for dy in (-w / 2, w / 2)])
     angles = np.arctan2(corners[:, 1], corners[:, 0])
     if np.hypot(x, y) < np.hypot(l, w) / 2 or angles.max() - angles.min() > math.pi:
-        return slice(0, 0), np.zeros((64, 0)), np.zeros((64, 0))
+        return slice(0, 0), np.zeros((64, 0)), np.zeros((64, 0), bool), np.zeros((64, 0))
     lo = int(np.searchsorted(AZIMUTHS, angles.min()))
     hi = int(np.searchsorted(AZIMUTHS, angles.max()))
     columns = slice(max(lo - 1, 0), min(hi + 1, len(AZIMUTHS)))
@@ -264,13 +365,22 @@ def _cast_box(part: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarr
             t_near = np.maximum(t_near, np.minimum(t1, t2))
             t_far = np.minimum(t_far, np.maximum(t1, t2))
     hit = (t_near <= t_far) & (t_near > 0)
-    return columns, np.where(hit, t_near, np.inf), hit
+    return columns, np.where(hit, t_near, np.inf), hit, np.where(hit, t_far - t_near, 0.0)
+
+
+def _porous(t: np.ndarray, hit: np.ndarray, chord: np.ndarray, porosity: float,
+            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Foliage and fences: a share ``0.6 * porosity`` of the rays that hit pass through untouched (they go on to
+    whatever lies behind); the others return from a depth drawn uniformly over the first ``porosity`` of their
+    chord. Returns the new hit distances (inf where passed) and hit mask."""
+    hit = hit & (rng.random(hit.shape) >= 0.6 * porosity)
+    return np.where(hit, t + porosity * rng.random(hit.shape) * chord, np.inf), hit
 
 
 def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     """One scene: points ``[N, 4]`` float32 (x, y, z, reflectance) and its KITTI labels (camera frame)."""
     rng = np.random.default_rng(seed)
-    street, objects, static = _scene(rng)
+    street, objects, static, _ = _scene(rng)
     shape = _DIRECTIONS.shape[:2]
     # Ground: z = -h + a x + b y  =>  t = -h / (dz - a dx - b dy)
     denominator = _DIRECTIONS[..., 2] - street.slope[0] * _DIRECTIONS[..., 0] - street.slope[1] * _DIRECTIONS[..., 1]
@@ -284,9 +394,11 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     primitives = [(part, -1) for part in static] + [(part, i) for i, o in enumerate(objects) for part in o.parts]
     object_hits = [np.zeros(shape, bool) for _ in objects]
     for part, index in primitives:
-        columns, t, hit = _cast_box(part, depth)
+        columns, t, hit, chord = _cast_box(part)
         if t.size == 0:
             continue
+        if part[9] > 0:
+            t, hit = _porous(t, hit, chord, part[9], rng)
         if index >= 0:
             object_hits[index][:, columns] |= hit
         closer = t < depth[:, columns]

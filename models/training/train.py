@@ -190,11 +190,14 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
     if database is not None:
         log(f"object database: {len(database)} objects from {len(dataset)} frames")
     state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
-             "train_frames": len(dataset), "config": asdict(config), "history": []}
+             "data_source": _data_source(data), "train_frames": len(dataset), "config": asdict(config),
+             "history": []}
     last = out / "last.safetensors"
     if resume and last.exists():
         state = load_training_state(last, model, optimizer)
-        state.setdefault("configs", []).append({"from_step": state["step"], **asdict(config)})
+        # Each resumed part records its own recipe and data, so a log that spans a data change says so.
+        state.setdefault("configs", []).append({"from_step": state["step"], "data": str(data),
+                                                "data_source": _data_source(data), **asdict(config)})
         model.train()
         log(f"resumed from {last} at epoch {state['epoch']}, step {state['step']}")
     run_started = time.time()
@@ -240,6 +243,13 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         save_checkpoint(last, model, optimizer, state)
     log(f"finished at epoch {state['epoch']}, step {state['step']}, {state['seconds'] / 60:.1f} min -> {last}")
     return last
+
+
+def _data_source(data: str | Path) -> str | None:
+    """What wrote the training folder: the first line of the generator's ``SYNTH.txt`` (its version, seed and
+    frame count), or None for a folder that has none (real or converted data)."""
+    marker = Path(data) / "SYNTH.txt"
+    return marker.read_text().splitlines()[0].strip() if marker.exists() else None
 
 
 def training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
