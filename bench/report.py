@@ -42,6 +42,8 @@ def to_markdown(report: dict) -> str:
             cells = [f"{ms[cloud]:.0f} ({base[cloud] / ms[cloud]:.2f}x)" if cloud in base else f"{ms[cloud]:.0f}"
                      for ms in combos.values()]
             lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
+        for combo, why in report.get("runtimes_unavailable", {}).items():
+            lines += ["", f"Not timed, `{combo}`: {why}"]
     if "openvino_stages" in report:
         precisions = report["openvino_stages"]
         lines += ["", "OpenVINO per stage (float32 file; ms, median of the node counters over the timed runs; "

@@ -80,7 +80,10 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             if runtimes:
                 from tadp.runtime.openvino_backend import openvino_available
 
-                report["runtimes"] = pool.submit(runtime_worker, files, frames, threads, repeat).result()
+                report["runtimes"], unavailable = pool.submit(runtime_worker, files, frames, threads,
+                                                              repeat).result()
+                if unavailable:
+                    report["runtimes_unavailable"] = unavailable
                 if openvino_available():
                     report["openvino_stages"] = pool.submit(openvino_stage_worker, profiling, frames, threads,
                                                             repeat).result()

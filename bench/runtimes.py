@@ -18,16 +18,23 @@ RUNTIME_COMBINATIONS = (("fp32", "onnxruntime", "f32"), ("fp32", "openvino", "f3
                         ("int8", "onnxruntime", "f32"), ("int8", "openvino", "f32"), ("int8", "openvino", "bf16"))
 
 
-def runtime_worker(files: dict[str, str], clouds: dict[str, np.ndarray], threads: int, repeat: int) -> dict:
-    """``{"<file> <runtime> <precision>": {cloud: ms}}`` for every combination that can run here."""
+def runtime_worker(files: dict[str, str], clouds: dict[str, np.ndarray], threads: int,
+                   repeat: int) -> tuple[dict, dict]:
+    """``({"<file> <runtime> <precision>": {cloud: ms}}, {"<file> <runtime> <precision>": why})``: the times of
+    every combination that runs here, and why each one installed here could not be compiled on this CPU."""
     from tadp.runtime.detector import Detector
-    from tadp.runtime.openvino_backend import openvino_available
+    from tadp.runtime.openvino_backend import OpenVinoCompileError, openvino_available
 
     out: dict[str, dict[str, float]] = {}
+    unavailable: dict[str, str] = {}
     for file, runtime, precision in RUNTIME_COMBINATIONS:
         if file not in files or (runtime == "openvino" and not openvino_available()):
             continue
-        detector = Detector(files[file], threads=threads, runtime=runtime, precision=precision)
-        out[f"{file} {runtime} {precision}"] = {name: median_ms(lambda: detector.raw(points), repeat)
-                                                for name, points in clouds.items()}
-    return out
+        key = f"{file} {runtime} {precision}"
+        try:
+            detector = Detector(files[file], threads=threads, runtime=runtime, precision=precision)
+        except OpenVinoCompileError as error:
+            unavailable[key] = str(error)
+            continue
+        out[key] = {name: median_ms(lambda: detector.raw(points), repeat) for name, points in clouds.items()}
+    return out, unavailable

@@ -20,7 +20,7 @@ from tadp.core.points import as_points
 from .contract import check_contract
 from .metadata import ModelMetadata
 
-__all__ = ["OpenVinoBackend", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile", "compile_for_cpu",
+__all__ = ["OpenVinoBackend", "OpenVinoCompileError", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile", "compile_for_cpu",
            "run_all", "read_metadata_props", "lookups_as_gather", "voxelizer_kept_f32"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
@@ -149,6 +149,14 @@ def voxelizer_kept_f32(model) -> list[str]:
     return list(kept)
 
 
+class OpenVinoCompileError(ValueError):
+    """OpenVINO read the file but its CPU plugin could not compile it at the asked precision on this CPU.
+
+    Seen with ``--int8-scope all`` files under bf16 on an Intel Xeon with AMX (OpenVINO 2026.4): "No suitable
+    implementations" for some int8 convolutions, while the same file compiles in f32 and the default (sparse)
+    int8 scope compiles in both."""
+
+
 @dataclass(frozen=True)
 class CompiledFile:
     """An OpenVINO ``CompiledModel`` of a tadp file; its first ``file_outputs`` outputs are the file's, in the
@@ -180,7 +188,16 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
         config["INFERENCE_NUM_THREADS"] = int(threads)
     if profile:
         config["PERF_COUNT"] = True
-    return CompiledFile(core.compile_model(model, "CPU", config), file_outputs)
+    try:
+        compiled = core.compile_model(model, "CPU", config)
+    except RuntimeError as error:
+        reason = str(error).strip().splitlines()[-1].strip() if str(error).strip() else type(error).__name__
+        file_precision = read_metadata_props(Path(path)).get("tadp.precision", "fp32")
+        hint = (" Use precision 'f32': the file's int8 operators run in int8 at either precision."
+                if file_precision == "int8" and precision == "bf16" else "")
+        raise OpenVinoCompileError(f"OpenVINO cannot compile {Path(path).name} ({file_precision} file) at "
+                                   f"precision {precision} on this CPU: {reason}.{hint}") from error
+    return CompiledFile(compiled, file_outputs)
 
 
 def run_all(compiled: CompiledFile, points: np.ndarray) -> list[np.ndarray]:
@@ -200,7 +217,8 @@ class OpenVinoBackend:
     Raises:
         ImportError: OpenVINO is not installed (``pip install 'tadp[openvino]'``).
         ContractError, ValueError: as :class:`~tadp.runtime.detector.OnnxBackend`; ValueError also for a
-            precision OpenVINO lacks.
+            precision OpenVINO lacks. OpenVinoCompileError (a ValueError): the CPU plugin cannot compile the
+            file at that precision on this CPU.
     """
 
     name = "openvino"

@@ -35,7 +35,11 @@ def test_quick_benchmark(kitti_dir):
     expected = {"fp32 onnxruntime f32", "int8 onnxruntime f32"}
     if openvino_available():
         expected |= {f"{f} openvino {p}" for f in ("fp32", "int8") for p in ("f32", "bf16")}
-    assert set(report["runtimes"]) == expected
+    # ... or, for an int8 file OpenVINO cannot compile in bf16 on this CPU (AMX), said why, not crashed.
+    unavailable = report.get("runtimes_unavailable", {})
+    assert set(report["runtimes"]) | set(unavailable) == expected and not set(report["runtimes"]) & set(unavailable)
+    assert set(unavailable) <= {"int8 openvino bf16"} and all("OpenVINO cannot compile" in why
+                                                                for why in unavailable.values())
     assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
     if openvino_available():  # OpenVINO's node counters, every node attributed to a stage
         assert set(report["openvino_stages"]) == {"f32", "bf16"}
@@ -47,7 +51,7 @@ def test_quick_benchmark(kitti_dir):
             assert 0.3 * ms < sum(per_stage.values()) < 3 * ms
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
-    assert "int8 onnxruntime f32" in table
+    assert "int8 onnxruntime f32" in table and all(f"Not timed, `{c}`" in table for c in unavailable)
     assert ("openvino bf16 ms" in table) == openvino_available()
 
 

@@ -230,6 +230,26 @@ def test_int8_file_runs_on_openvino(shipped_int8, kitti_dir):
     assert total >= 1 and matched / total >= 0.9, (matched, total)
 
 
+@needs_openvino
+def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8_all, kitti_dir):
+    """``--int8-scope all`` under OpenVINO bf16: where the CPU plugin compiles it (no AMX), it runs; on a Xeon
+    with AMX it cannot (OpenVINO 2026.4: "No suitable implementations"), and then the error is a typed
+    ValueError that names the file, the precision and the way out, not OpenVINO's bare RuntimeError."""
+    from tadp.runtime.openvino_backend import OpenVinoCompileError
+
+    path, _ = shipped_int8_all
+    points = load_frame(kitti_dir, "000008")
+    assert len(Detector(path, threads=2, runtime="openvino", precision="f32").detect(points).scores) >= 0
+    try:
+        detector = Detector(path, threads=2, runtime="openvino", precision="bf16")
+    except OpenVinoCompileError as error:
+        message = str(error)
+        assert path.name in message and "int8 file" in message and "precision bf16" in message
+        assert "Use precision 'f32'" in message
+        return
+    assert np.isfinite(detector.detect(points).scores).all()
+
+
 def test_matched_share_by_hand():
     box = np.array([[10.0, 0, -1, 4, 2, 1.5, 0]])
     shifted = box + np.array([[0.2, 0, 0, 0, 0, 0, 0]])  # BEV IoU 3.8 * 2 / (4.2 * 2) = 0.905
