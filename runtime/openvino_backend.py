@@ -191,7 +191,8 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     try:
         compiled = core.compile_model(model, "CPU", config)
     except RuntimeError as error:
-        reason = str(error).strip().splitlines()[-1].strip() if str(error).strip() else type(error).__name__
+        reason = (str(error).strip().splitlines()[-1].strip().rstrip(".") if str(error).strip()
+                  else type(error).__name__)
         file_precision = read_metadata_props(Path(path)).get("tadp.precision", "fp32")
         hint = (" Use precision 'f32': the file's int8 operators run in int8 at either precision."
                 if file_precision == "int8" and precision == "bf16" else "")
