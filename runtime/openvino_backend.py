@@ -20,8 +20,8 @@ from tadp.core.points import as_points
 from .contract import check_contract
 from .metadata import ModelMetadata
 
-__all__ = ["OpenVinoBackend", "OpenVinoCompileError", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile", "compile_for_cpu",
-           "run_all", "read_metadata_props", "lookups_as_gather", "voxelizer_kept_f32"]
+__all__ = ["OpenVinoBackend", "OpenVinoCompileError", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile",
+           "compile_for_cpu", "run_all", "read_metadata_props", "lookups_as_gather", "voxelizer_kept_f32"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
 _ELEMENT_TYPES = {"f32": "tensor(float)", "i64": "tensor(int64)", "i32": "tensor(int32)", "f16": "tensor(float16)",

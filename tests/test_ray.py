@@ -55,13 +55,24 @@ def replica_pids() -> set[int]:
 @pytest.fixture(scope="module")
 def ray_cluster():
     """An existing Ray cluster, as an operator starts one (``ray start --head``), bound to 127.0.0.1; its
-    address. Stopped at the end of the module."""
-    port = _free_port()
+    address. Stopped at the end of the module.
+
+    ``ray start`` is tried three times on fresh ports: once in a clean-clone CI run it exited 1 for all three
+    tests of this module, and started at once when run again by hand. A start that keeps failing fails the tests
+    with what Ray printed."""
     env = dict(os.environ)
     ray_cli = str(Path(sys.executable).with_name("ray"))
-    subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
-                    "--num-cpus", str(os.cpu_count()), "--include-dashboard", "false", "--disable-usage-stats"],
-                   env=env, check=True, capture_output=True, timeout=180)
+    for attempt in range(3):
+        port = _free_port()
+        started = subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                                  "--num-cpus", str(os.cpu_count()), "--include-dashboard", "false",
+                                  "--disable-usage-stats"], env=env, capture_output=True, text=True, timeout=180)
+        if started.returncode == 0:
+            break
+        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=180)
+    else:
+        pytest.fail(f"ray start --head failed 3 times (exit {started.returncode}):\n"
+                    f"{started.stdout[-2000:]}\n{started.stderr[-2000:]}")
     try:
         yield f"127.0.0.1:{port}", env
     finally:

@@ -234,7 +234,7 @@ def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
     a few per cent of the fp32 losses from the same weights on the same batch, and finite gradients.
 
     The comparison uses the shipped weights, where resumed training runs: at a random initialisation the
-    logits sit near ties and a batch of 8 positives puts bf16's direction loss 10-25 % from fp32's (the
+    logits sit near ties and a batch of 8 positives puts bf16's direction loss 7-28 % from fp32's (the
     from-scratch loss curves are compared over 150 steps in the README); there only finiteness is checked."""
     from tadp.models import build_model
     from tadp.models.training.losses import LossWeights
