@@ -239,7 +239,8 @@ def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8_all, kitti
 
     path, _ = shipped_int8_all
     points = load_frame(kitti_dir, "000008")
-    assert len(Detector(path, threads=2, runtime="openvino", precision="f32").detect(points).scores) >= 0
+    f32 = Detector(path, threads=2, runtime="openvino", precision="f32").detect(points)  # compiles and runs
+    assert np.isfinite(f32.scores).all() and np.isfinite(f32.array).all()
     try:
         detector = Detector(path, threads=2, runtime="openvino", precision="bf16")
     except OpenVinoCompileError as error:
