@@ -7,7 +7,8 @@ bushes, hedges, low walls, fences, grass verges, street furniture (bins, cabinet
 unlabelled car-sized boxes (skips, containers, trailers, kiosks), parked rows and traffic of cars built from a
 body, a cabin and four wheels (rays pass under the body between the wheels), vans, pedestrians and cyclists.
 Foliage is porous: a ray may pass through it or stop anywhere inside it, so it returns a volume of scattered
-points, not a surface. Range noise, dropout (more at range and on glass) and intensity per material follow. Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
+points, not a surface. Range noise, dropout (more at range and on glass) and intensity per material follow.
+Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
 from its projection into image 2 with the real KITTI calibration of the 2011_09_26 drive.
 
 Everything is vectorised over rays; each box is tested only against the azimuth columns it spans.
@@ -29,7 +30,8 @@ __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_datase
 # 2: a car is labelled by the points inside its box as read back from the label file.
 # 3: the azimuth step and the ground's reflectance measured against real KITTI scans (``tadp scan-stats``).
 # 4: hard negatives of a car's size and height (hedges, low walls, fences, street furniture, containers, facade
-#    pillars and bays) and porous foliage, so that clutter is not only walls, poles and solid boxes.
+#    pillars and bays) and porous foliage, so that clutter is not only walls, poles and solid boxes; parked rows
+#    filled to 5-75 % per street instead of 75 % everywhere.
 SYNTH_VERSION = "4"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
@@ -64,8 +66,9 @@ class SceneObject:
 
 def primitive(x, y, z, l, w, h, yaw, reflectance, glass=0.0, porosity=0.0) -> np.ndarray:
     """One ray-cast box: centre ``x, y, z``, size ``l, w, h``, heading ``yaw`` (LiDAR frame), the reflectance it
-    returns, ``glass`` (extra dropout of its returns) and ``porosity`` in [0, 1]: the chance that a ray passes
-    through it untouched and, for a ray it stops, how far into it (as a share of the chord) the return may lie."""
+    returns, ``glass`` (extra dropout of its returns) and ``porosity`` in [0, 1]: ``0.6 * porosity`` of the rays
+    pass through it untouched and, for a ray it stops, the return lies up to ``porosity`` of the chord inside it
+    (:func:`_porous`)."""
     return np.array([x, y, z, l, w, h, yaw, reflectance, glass, porosity], dtype=np.float64)
 
 
