@@ -45,9 +45,12 @@ bench: $(STAMP)
 	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
 	  --json artifacts/bench.json --markdown artifacts/bench.md
 
-# The shipped checkpoint's recipe (see the model card in README.md): data, then the bf16 run. It resumes from
-# runs/$(PRESET)/last.safetensors (weights, optimizer moments, position in the epoch), so it can be run in parts.
+# The shipped checkpoint's recipe (see the model card in README.md): data, then the run (bf16 where the CPU has
+# it). It resumes from runs/$(PRESET)/last.safetensors (weights, optimizer moments, position in the epoch), so it
+# can be run in parts.
 TRAIN_MINUTES ?= 600
+# auto: bf16 where the CPU has native bf16 (AMX, AVX-512 BF16), else fp32 (emulated bf16 is ~5x slower).
+TRAIN_PRECISION ?= auto
 train: $(STAMP)
 	test -f runs/synth/val/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
 	test -f runs/synth/train/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0
@@ -58,7 +61,7 @@ train: $(STAMP)
 	   cp checkpoints/$(PRESET).training.json runs/$(PRESET)/last.json)
 	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --val runs/synth/val --val-frames 100 \
 	  --out runs/$(PRESET) --epochs 14 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
-	  --precision bf16 --gt-sampling 15 --max-minutes $(TRAIN_MINUTES) --resume
+	  --precision $(TRAIN_PRECISION) --gt-sampling 15 --max-minutes $(TRAIN_MINUTES) --resume
 
 # The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
 card: $(ONNX)

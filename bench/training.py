@@ -64,7 +64,10 @@ def compare_precisions(preset: str, data: str | Path, steps: int = 200, threads:
             row[p] = (float(total.mean()), float(total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1
                       else 0.0)
         windows.append(row)
+    from tadp.models.training.train import native_bf16, resolve_precision
+
     return {"preset": preset, "data": str(data), "threads": threads, "steps": steps, "window": window,
+            "native_bf16": native_bf16(), "auto_precision": resolve_precision("auto"),
             "frames_per_second": {p: r["frames_per_second"] for p, r in runs.items()},
             "median_step_seconds": {p: float(np.median(r["step_seconds"][1:] or r["step_seconds"]))
                                     for p, r in runs.items()},
@@ -74,7 +77,9 @@ def compare_precisions(preset: str, data: str | Path, steps: int = 200, threads:
 def to_markdown(report: dict) -> str:
     precisions = list(report["frames_per_second"])
     lines = [f"Preset `{report['preset']}`, {report['threads']} thread(s), batch 4, {report['steps']} steps per "
-             f"precision from the same initial weights on the same batches.", "",
+             f"precision from the same initial weights on the same batches. This CPU "
+             f"{'has' if report['native_bf16'] else 'has no'} native bf16: `--precision auto` trains in "
+             f"{report['auto_precision']}.", "",
              "| precision | step s (median) | frames/s |", "|---|---|---|"]
     for p in precisions:
         lines.append(f"| {p} | {report['median_step_seconds'][p]:.2f} | {report['frames_per_second'][p]:.2f} |")

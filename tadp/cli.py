@@ -690,8 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--val", default=None, help="validation folder (KITTI format): AP after every epoch")
     train.add_argument("--val-frames", type=int, default=0,
                        help="with --val: its first N frames (0: all); without: hold out the last N of --data")
-    train.add_argument("--precision", choices=("fp32", "bf16"), default="bf16",
-                       help="bf16: forward under bfloat16 autocast (AMX), float32 weights, losses and optimizer")
+    train.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                       help="bf16: forward under bfloat16 autocast (AMX), float32 weights, losses and optimizer; "
+                            "auto: bf16 where the CPU has native bf16 (AMX or AVX-512 BF16), else fp32")
     train.add_argument("--gt-sampling", type=int, default=15,
                        help="paste objects from other training frames up to this many per frame (0: off)")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")

@@ -187,8 +187,10 @@ def test_tiny_training_loss_falls(tmp_path):
     from tadp.models.training.train import TrainConfig, train
 
     write_dataset(tmp_path / "data", 4, seed=11, progress=False)
-    # bf16 (the default) must learn too; no pasted objects, so the frames it learns are the frames it is scored on.
-    config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2, gt_sampling_target=0)
+    # bf16 (the default on CPUs with native bf16) must learn too, here on any CPU; no pasted objects, so the
+    # frames it learns are the frames it is scored on.
+    config = TrainConfig(epochs=12, batch_size=2, lr=0.003, seed=0, threads=2, gt_sampling_target=0,
+                         precision="bf16")
     logs = []
     last = train("tiny", tmp_path / "data", tmp_path / "run", config, progress=False, log=logs.append)
     import json
@@ -219,6 +221,24 @@ def test_tiny_training_loss_falls(tmp_path):
         return compute_losses(model, maps, samples, config.weights)["total"].item()
 
     assert loss_of(build_model("tiny", last)) < 0.85 * loss_of(build_model("tiny", seed=0))
+
+
+@pytest.mark.parametrize("amx, avx512_bf16, expected", [(True, False, "bf16"), (False, True, "bf16"),
+                                                       (False, False, "fp32")])
+def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_bf16(monkeypatch, amx, avx512_bf16, expected):
+    """Emulated bf16 is ~5x slower than fp32 (12.2 against 2.4 s per step on an AVX2 CPU), so ``auto``, the
+    default, picks bf16 only with AMX or AVX-512 BF16; the config then holds what runs, which the log records."""
+    from dataclasses import asdict
+
+    from tadp.models.training.train import TrainConfig, resolve_precision
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    assert resolve_precision("auto") == expected
+    assert TrainConfig().precision == expected and asdict(TrainConfig())["precision"] == expected
+    assert TrainConfig(precision="fp32").precision == "fp32" and TrainConfig(precision="bf16").precision == "bf16"
+    with pytest.raises(ValueError, match="precision must be 'auto' or one of"):
+        TrainConfig(precision="fp16")
 
 
 def _synthetic_batch(tmp_path, frames=2):

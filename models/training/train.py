@@ -24,9 +24,29 @@ from .synth import ELEVATIONS
 from .targets import assign_targets, direction_targets
 
 __all__ = ["TrainConfig", "PRECISIONS", "compute_losses", "train", "save_checkpoint", "load_training_state",
-           "training_step", "training_sample", "dense_channels_last"]
+           "training_step", "training_sample", "dense_channels_last", "native_bf16", "resolve_precision"]
 
 PRECISIONS = ("fp32", "bf16")
+
+
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX-512 BF16).
+
+    Without either, oneDNN emulates bf16 and autocast is a slowdown, not a speed-up: on an AVX2 AMD EPYC a
+    ``tadp_lite_kitti_car`` step took 12.2 s in bf16 against 2.4 s in fp32 (2 threads, ``tadp bench-train``)."""
+    cpu = getattr(torch, "cpu", None)
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+def resolve_precision(precision: str) -> str:
+    """``"auto"`` -> ``"bf16"`` where the CPU has native bf16 (:func:`native_bf16`), else ``"fp32"``; a named
+    precision is returned as it is, after a check."""
+    if precision == "auto":
+        return "bf16" if native_bf16() else "fp32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be 'auto' or one of {PRECISIONS}, got {precision!r}")
+    return precision
 
 
 @dataclass
@@ -48,15 +68,15 @@ class TrainConfig:
     # Eq. 4's GIoU loss on the decoded boxes of positive anchors (the paper's best row, TADH with GIoU).
     giou: bool = True
     # bf16: the forward under bfloat16 autocast (AMX), the dense 2-D part channels-last; master weights, the
-    # head's final maps, the losses and the optimizer stay float32.
-    precision: str = "bf16"
+    # head's final maps, the losses and the optimizer stay float32. "auto" (the default) is resolved when the
+    # config is made, to bf16 on CPUs with native bf16 and fp32 elsewhere, so the log records what ran.
+    precision: str = "auto"
     # Ground-truth sampling: paste objects from other training frames until a frame holds this many (0: off).
     gt_sampling_target: int = 15
     noise: SensorNoise = field(default_factory=SensorNoise)
 
     def __post_init__(self):
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        self.precision = resolve_precision(self.precision)
 
 
 def _per_anchor(t: torch.Tensor, count: int, k: int) -> torch.Tensor:
@@ -187,6 +207,8 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         dense_channels_last(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     database = (ObjectDatabase.from_dataset(dataset, progress=progress) if config.gt_sampling_target else None)
+    log(f"precision {config.precision} (this CPU {'has' if native_bf16() else 'has no'} native bf16), "
+        f"{config.threads} thread(s)")
     if database is not None:
         log(f"object database: {len(database)} objects from {len(dataset)} frames")
     state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
