@@ -38,13 +38,14 @@ class Combination:
         return f"{self.file} file, {self.runtime} {self.precision}"
 
 
-def combinations(files: dict[str, Path], openvino: bool) -> list[Combination]:
-    """Every runnable combination, the reference (float32 file, onnxruntime f32) first."""
+def combinations(files: dict[str, Path], openvino: bool, bf16: bool = True) -> list[Combination]:
+    """Every runnable combination, the reference (float32 file, onnxruntime f32) first; OpenVINO's bf16 only
+    with ``bf16`` (a CPU with bf16 units)."""
     out = []
     for file in files:
         out.append(Combination(file, "onnxruntime", "f32"))
         if openvino:
-            out += [Combination(file, "openvino", "f32"), Combination(file, "openvino", "bf16")]
+            out += [Combination(file, "openvino", "f32")] + ([Combination(file, "openvino", "bf16")] if bf16 else [])
     return out
 
 
@@ -81,9 +82,12 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
                      val_frames: int | None = None, threads: int = 2, openvino: bool | None = None) -> dict:
     """The table of the module docstring. ``files``: ``{"fp32": path, "int8": path}`` (int8 optional)."""
     from tadp.runtime.detector import Detector
-    from tadp.runtime.openvino_backend import openvino_available
+    from tadp.runtime.openvino_backend import cpu_capabilities, openvino_available, openvino_bf16_supported
 
     openvino = openvino_available() if openvino is None else openvino
+    bf16 = openvino and openvino_bf16_supported()
+    not_run = {} if bf16 or not openvino else {
+        "openvino bf16": f"this CPU has no bf16 units (OpenVINO's capabilities: {', '.join(cpu_capabilities())})"}
     files = {k: Path(v) for k, v in files.items()}
     val_dir = Path(val_dir)
     names = sorted(p.stem for p in (val_dir / "velodyne").glob("*.bin"))[:val_frames]
@@ -93,7 +97,7 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
         kitti_dir = Path(kitti_dir)
         real = {p.stem: read_points(p) for p in sorted((kitti_dir / "velodyne").glob("*.bin"))}
     rows, reference = [], None
-    for combo in combinations(files, openvino):
+    for combo in combinations(files, openvino, bf16):
         detector = Detector(files[combo.file], threads=threads, runtime=combo.runtime, precision=combo.precision)
         class_names = detector.post.class_names
         detector.detect(next(iter(val.values())))  # warm-up: first-run allocations and compilation
@@ -115,7 +119,7 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
         row["ap40_3d_delta"] = row["val"]["3d_AP40_moderate"] - ref_row["val"]["3d_AP40_moderate"]
         rows.append(row)
     return {"val_dir": str(val_dir), "val_frames": len(names), "kitti_dir": str(kitti_dir) if real else None,
-            "threads": threads, "openvino": openvino, "rows": rows}
+            "threads": threads, "openvino": openvino, "rows": rows, "not_run": not_run}
 
 
 def to_markdown(report: dict) -> str:
@@ -134,4 +138,6 @@ def to_markdown(report: dict) -> str:
             f"{r['ap40_3d_delta']:+.2f} | "
             + (f"{real['found']}/{real['total']} | {real['false_positives']} | {rm[0]}/{rm[1]} |" if real else
                "- | - | - |"))
+    for combo, why in report.get("not_run", {}).items():
+        lines += ["", f"Not run, `{combo}`: {why}."]
     return "\n".join(lines)

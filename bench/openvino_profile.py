@@ -53,12 +53,16 @@ def stage_of_compiled_nodes(runtime_model, stage_of_file_node: dict[str, str]) -
 
 
 def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads: int, repeat: int,
-                          precisions=("f32", "bf16")) -> dict:
+                          precisions: tuple[str, ...] | None = None) -> dict:
     """``{precision: {"stage_ms": {cloud: {stage: ms}}, "unattributed_ms": {cloud: ms}}}``: the median over
-    ``repeat`` runs after one warm-up of each stage's summed node time."""
+    ``repeat`` runs after one warm-up of each stage's summed node time. ``precisions``: by default f32, and
+    bf16 where this CPU runs it."""
     import onnx
 
-    from tadp.runtime.openvino_backend import compile_for_cpu
+    from tadp.runtime.openvino_backend import compile_for_cpu, openvino_bf16_supported
+
+    if precisions is None:
+        precisions = ("f32", "bf16") if openvino_bf16_supported() else ("f32",)
 
     of_node, of_tensor = stage_of_file_nodes(onnx.load(profiling, load_external_data=False))
     stage_of_file_node = {**of_tensor, **of_node}

@@ -3,8 +3,9 @@
 OpenVINO reads the standard-operator file unchanged (NonZero, ScatterND, GridSample, TopK and, for an int8 file,
 QuantizeLinear / DequantizeLinear). ``precision`` is its inference precision for the floating-point arithmetic:
 ``f32``, or ``bf16`` on the CPU's AMX / AVX-512 bf16 units. On those CPUs OpenVINO's default is bf16, so f32 is
-always asked for explicitly. An int8 file's quantized operators run in int8 under either. Under bf16 the
-voxelizer's arithmetic is kept in f32 (:func:`voxelizer_kept_f32`).
+always asked for explicitly. On a CPU without them OpenVINO would compile a bf16 request in f32 without a word,
+so bf16 is refused there (:func:`openvino_bf16_supported`). An int8 file's quantized operators run in int8 under
+either. Under bf16 the voxelizer's arithmetic is kept in f32 (:func:`voxelizer_kept_f32`).
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from tadp.core.points import as_points
 from .contract import check_contract
 from .metadata import ModelMetadata
 
-__all__ = ["OpenVinoBackend", "OpenVinoCompileError", "OPENVINO_PRECISIONS", "openvino_available", "CompiledFile",
+__all__ = ["OpenVinoBackend", "OpenVinoCompileError", "OPENVINO_PRECISIONS", "openvino_available",
+           "openvino_bf16_supported", "cpu_capabilities", "CompiledFile",
            "compile_for_cpu", "run_all", "read_metadata_props", "lookups_as_gather", "voxelizer_kept_f32"]
 
 OPENVINO_PRECISIONS = ("f32", "bf16")
@@ -34,6 +36,20 @@ def openvino_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def cpu_capabilities() -> list[str]:
+    """OpenVINO's ``OPTIMIZATION_CAPABILITIES`` of this CPU (``FP32``, ``INT8``, ``BF16`` where it has AMX or
+    AVX-512 BF16, ...)."""
+    import openvino as ov
+
+    return [str(c) for c in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")]
+
+
+def openvino_bf16_supported() -> bool:
+    """Whether OpenVINO runs bf16 on this CPU. Where it does not (an AVX2 AMD EPYC: ``FP32, INT8, BIN,
+    EXPORT_IMPORT``), ``INFERENCE_PRECISION_HINT=bf16`` compiles every operator in f32 and raises nothing."""
+    return openvino_available() and "BF16" in cpu_capabilities()
 
 
 @dataclass(frozen=True)
@@ -154,7 +170,8 @@ class OpenVinoCompileError(ValueError):
 
     Seen with ``--int8-scope all`` files under bf16 on an Intel Xeon with AMX (OpenVINO 2026.4): "No suitable
     implementations" for some int8 convolutions, while the same file compiles in f32 and the default (sparse)
-    int8 scope compiles in both."""
+    int8 scope compiles in both. Also raised for bf16 on a CPU without bf16 units, where OpenVINO would run f32
+    under the name bf16."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +199,12 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     file_outputs = len(model.outputs)
     lookups_as_gather(model)
     if precision == "bf16":
+        capabilities = cpu_capabilities()
+        if "BF16" not in capabilities:
+            raise OpenVinoCompileError(
+                f"OpenVINO cannot run {Path(path).name} at precision bf16 on this CPU: it has no bf16 units (AMX "
+                f"or AVX-512 BF16; OpenVINO's CPU capabilities here: {', '.join(capabilities)}), so OpenVINO "
+                f"would compute in f32 under the name bf16. Use precision 'f32'.")
         voxelizer_kept_f32(model)
     config = {"INFERENCE_PRECISION_HINT": precision, "PERFORMANCE_HINT": "LATENCY"}
     if threads:

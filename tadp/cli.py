@@ -325,6 +325,7 @@ def _load_for_serving(settings, explicit_path: bool):
 
     from tadp.runtime.contract import ContractError
     from tadp.runtime.detector import Detector
+    from tadp.runtime.openvino_backend import OpenVinoCompileError
 
     path = Path(settings.model_path)
     if not path.exists():
@@ -341,6 +342,8 @@ def _load_for_serving(settings, explicit_path: bool):
     except ContractError as error:
         raise _Refusal(f"{path} is not a tadp detector: its interface breaks the contract ({error})") from error
     except ImportError as error:  # runtime openvino without the extra installed
+        raise _Refusal(str(error)) from error
+    except OpenVinoCompileError as error:  # a readable file OpenVINO cannot run at this precision on this CPU
         raise _Refusal(str(error)) from error
     except OSError as error:
         raise _Refusal(f"cannot read {path}: {error.strerror or error}") from error

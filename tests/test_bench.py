@@ -35,14 +35,21 @@ def test_quick_benchmark(kitti_dir):
     expected = {"fp32 onnxruntime f32", "int8 onnxruntime f32"}
     if openvino_available():
         expected |= {f"{f} openvino {p}" for f in ("fp32", "int8") for p in ("f32", "bf16")}
-    # ... or, for an int8 file OpenVINO cannot compile in bf16 on this CPU (AMX), said why, not crashed.
+    # ... or, for an int8 file OpenVINO cannot compile in bf16 on this CPU (AMX), said why, not crashed; on a
+    # CPU without bf16 units both bf16 combinations are refused, saying so.
+    from tadp.runtime.openvino_backend import openvino_bf16_supported
+
     unavailable = report.get("runtimes_unavailable", {})
     assert set(report["runtimes"]) | set(unavailable) == expected and not set(report["runtimes"]) & set(unavailable)
-    assert set(unavailable) <= {"int8 openvino bf16"} and all("OpenVINO cannot compile" in why
-                                                                for why in unavailable.values())
+    if openvino_bf16_supported():
+        assert set(unavailable) <= {"int8 openvino bf16"} and all("OpenVINO cannot compile" in why
+                                                                    for why in unavailable.values())
+    elif openvino_available():
+        assert set(unavailable) == {"fp32 openvino bf16", "int8 openvino bf16"}
+        assert all("has no bf16 units" in why for why in unavailable.values())
     assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
     if openvino_available():  # OpenVINO's node counters, every node attributed to a stage
-        assert set(report["openvino_stages"]) == {"f32", "bf16"}
+        assert set(report["openvino_stages"]) == ({"f32", "bf16"} if openvino_bf16_supported() else {"f32"})
         for precision, stages in report["openvino_stages"].items():
             per_stage = stages["stage_ms"]["KITTI 000008"]
             assert set(per_stage) == set(STAGES) and per_stage["index maps"] > 0 and per_stage["neck"] > 0
@@ -52,7 +59,7 @@ def test_quick_benchmark(kitti_dir):
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "int8 onnxruntime f32" in table and all(f"Not timed, `{c}`" in table for c in unavailable)
-    assert ("openvino bf16 ms" in table) == openvino_available()
+    assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
 
 
 def test_both_gemm_forms_compute_the_sparse_convolution():

@@ -13,11 +13,17 @@ import pytest
 from tadp.bench.accuracy import matched_share
 from tadp.core.geometry import bev_iou
 from tadp.runtime.detector import Detector
-from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available, voxelizer_kept_f32
+from tadp.runtime.openvino_backend import (OpenVinoCompileError, cpu_capabilities, lookups_as_gather,
+                                           openvino_available, openvino_bf16_supported, voxelizer_kept_f32)
 from support import FRAMES, load_frame
 
 needs_openvino = pytest.mark.skipif(not openvino_available(),
                                     reason="OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
+needs_bf16_units = pytest.mark.skipif(
+    not openvino_bf16_supported(),
+    reason="this CPU has no bf16 units (AMX or AVX-512 BF16; OpenVINO's capabilities: "
+           f"{', '.join(cpu_capabilities()) if openvino_available() else 'OpenVINO not installed'}): bf16 is "
+           "refused here, which test_openvino_bf16_is_refused_without_bf16_units checks")
 
 
 def _quantized(shipped_onnx, tmp_path_factory, scope):
@@ -132,6 +138,30 @@ def test_openvino_lookup_rewrite_changes_no_output(shipped_onnx, kitti_dir):
 
 
 @needs_openvino
+def test_openvino_bf16_is_refused_without_bf16_units(shipped_onnx, kitti_dir, monkeypatch):
+    """Without AMX or AVX-512 BF16, OpenVINO compiles a bf16 request in f32 and says nothing (seen on an AVX2 AMD
+    EPYC: no operator of the runtime model in bf16); asked for bf16 there, the runtime refuses in words, and
+    ``tadp accuracy`` leaves the combination out. Simulated on any CPU, by the capabilities OpenVINO reports."""
+    from tadp.bench.accuracy import combinations
+    from tadp.runtime import openvino_backend
+
+    path, _ = shipped_onnx
+    monkeypatch.setattr(openvino_backend, "cpu_capabilities", lambda: ["FP32", "INT8", "BIN", "EXPORT_IMPORT"])
+    assert not openvino_backend.openvino_bf16_supported()
+    with pytest.raises(OpenVinoCompileError) as error:
+        Detector(path, threads=2, runtime="openvino", precision="bf16")
+    message = str(error.value)
+    assert path.name in message and "no bf16 units" in message and "FP32, INT8, BIN, EXPORT_IMPORT" in message
+    assert "Use precision 'f32'" in message
+    assert len(Detector(path, threads=2, runtime="openvino", precision="f32").detect(
+        load_frame(kitti_dir, "000008")).scores) > 0
+    names = [c.name for c in combinations({"fp32": path, "int8": path}, openvino=True, bf16=False)]
+    assert names == ["fp32 file, onnxruntime f32", "fp32 file, openvino f32", "int8 file, onnxruntime f32",
+                     "int8 file, openvino f32"]
+
+
+@needs_openvino
+@needs_bf16_units
 def test_openvino_bf16_finds_what_f32_finds(shipped_onnx, kitti_dir):
     path, _ = shipped_onnx
     clouds = _frames(kitti_dir)
@@ -148,6 +178,7 @@ def test_openvino_bf16_finds_what_f32_finds(shipped_onnx, kitti_dir):
 
 
 @needs_openvino
+@needs_bf16_units
 def test_openvino_bf16_keeps_the_voxelizer_f32(shipped_onnx):
     """Under bf16 every float operator of the voxelizer (the graph's head) runs in f32, and the added output
     leaves the file's outputs where they were."""
@@ -232,11 +263,10 @@ def test_int8_file_runs_on_openvino(shipped_int8, kitti_dir):
 
 @needs_openvino
 def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8_all, kitti_dir):
-    """``--int8-scope all`` under OpenVINO bf16: where the CPU plugin compiles it (no AMX), it runs; on a Xeon
-    with AMX it cannot (OpenVINO 2026.4: "No suitable implementations"), and then the error is a typed
-    ValueError that names the file, the precision and the way out, not OpenVINO's bare RuntimeError."""
-    from tadp.runtime.openvino_backend import OpenVinoCompileError
-
+    """``--int8-scope all`` under OpenVINO bf16: where the CPU plugin compiles it (AVX-512 BF16 without AMX), it
+    runs; on a Xeon with AMX it cannot (OpenVINO 2026.4: "No suitable implementations"), and then the error is a
+    typed ValueError that names the file, the precision and the way out, not OpenVINO's bare RuntimeError. A CPU
+    without bf16 units refuses bf16 for every file (the test above)."""
     path, _ = shipped_int8_all
     points = load_frame(kitti_dir, "000008")
     f32 = Detector(path, threads=2, runtime="openvino", precision="f32").detect(points)  # compiles and runs
@@ -245,8 +275,8 @@ def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8_all, kitti
         detector = Detector(path, threads=2, runtime="openvino", precision="bf16")
     except OpenVinoCompileError as error:
         message = str(error)
-        assert path.name in message and "int8 file" in message and "precision bf16" in message
-        assert "Use precision 'f32'" in message
+        assert path.name in message and "precision bf16" in message and "Use precision 'f32'" in message
+        assert ("int8 file" in message) == openvino_bf16_supported()
         return
     assert np.isfinite(detector.detect(points).scores).all()
 
