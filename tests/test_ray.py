@@ -52,16 +52,35 @@ def replica_pids() -> set[int]:
     return pids
 
 
+def _cluster_token(ray_cli: str, home: Path) -> Path | None:
+    """A token for a new cluster, as Ray 2.61+ asks of an operator before ``ray start --head`` (token
+    authentication is its default, and ``ray start`` makes no token); None for a Ray without token
+    authentication. Made under ``home``, not in the user's ``~/.ray``: the cluster and its clients read it
+    through ``RAY_AUTH_TOKEN_PATH``."""
+    made = subprocess.run([ray_cli, "get-auth-token", "--generate"], env=dict(os.environ, HOME=str(home)),
+                          capture_output=True, text=True, timeout=120)
+    if made.returncode != 0 and "No such command" in made.stderr:
+        return None
+    token = home / ".ray" / "auth_token"
+    assert made.returncode == 0 and token.is_file(), f"ray get-auth-token --generate failed:\n{made.stderr[-2000:]}"
+    return token
+
+
 @pytest.fixture(scope="module")
-def ray_cluster():
-    """An existing Ray cluster, as an operator starts one (``ray start --head``), bound to 127.0.0.1; its
-    address. Stopped at the end of the module.
+def ray_cluster(tmp_path_factory):
+    """An existing Ray cluster, as an operator starts one (a token first where Ray has token authentication,
+    then ``ray start --head``), bound to 127.0.0.1; its address and the environment that reaches it (the token's
+    path). Stopped at the end of the module.
 
     ``ray start`` is tried three times on fresh ports: once in a clean-clone CI run it exited 1 for all three
     tests of this module, and started at once when run again by hand. A start that keeps failing fails the tests
-    with what Ray printed."""
+    with what Ray printed. (With Ray 2.61 and no token it exited 1 every time: "Token authentication is enabled
+    but no authentication token was found".)"""
     env = dict(os.environ)
     ray_cli = str(Path(sys.executable).with_name("ray"))
+    token = _cluster_token(ray_cli, tmp_path_factory.mktemp("ray_home"))
+    if token is not None:
+        env["RAY_AUTH_TOKEN_PATH"] = str(token)
     for attempt in range(3):
         port = _free_port()
         started = subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
