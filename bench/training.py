@@ -52,6 +52,7 @@ def compare_precisions(preset: str, data: str | Path, steps: int = 200, threads:
     """Train ``steps`` steps per precision from the same start; throughput and windowed loss means."""
     from tadp.models.training.dataset import KittiDataset
     from tadp.models.training.sensor_augment import ObjectDatabase
+    from tadp.models.training.train import native_bf16, resolve_precision
 
     database = ObjectDatabase.from_dataset(KittiDataset(data)) if gt_sampling else None
     runs = {p: _run(preset, data, p, steps, threads, seed, gt_sampling, copy.deepcopy(database))
@@ -64,8 +65,6 @@ def compare_precisions(preset: str, data: str | Path, steps: int = 200, threads:
             row[p] = (float(total.mean()), float(total.std(ddof=1) / np.sqrt(len(total))) if len(total) > 1
                       else 0.0)
         windows.append(row)
-    from tadp.models.training.train import native_bf16, resolve_precision
-
     return {"preset": preset, "data": str(data), "threads": threads, "steps": steps, "window": window,
             "native_bf16": native_bf16(), "auto_precision": resolve_precision("auto"),
             "frames_per_second": {p: r["frames_per_second"] for p, r in runs.items()},
