@@ -52,8 +52,8 @@ TRAIN_MINUTES ?= 600
 # auto: bf16 where the CPU has native bf16 (AMX, AVX-512 BF16), else fp32 (emulated bf16 is ~5x slower).
 TRAIN_PRECISION ?= auto
 train: $(STAMP)
-	test -f runs/synth/val/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000
-	test -f runs/synth/train/SYNTH.txt || $(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0
+	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000 --keep-current
+	$(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0 --keep-current
 	# A fresh checkout goes on from the committed checkpoint (weights, Adam moments, step and epoch position).
 	test -f runs/$(PRESET)/last.safetensors || ! test -f checkpoints/$(PRESET).optim.safetensors || \
 	  (mkdir -p runs/$(PRESET) && cp checkpoints/$(PRESET).safetensors runs/$(PRESET)/last.safetensors && \
@@ -65,6 +65,7 @@ train: $(STAMP)
 
 # The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
 card: $(ONNX)
+	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000 --keep-current
 	$(BIN)/tadp detect runs/synth/val/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/val \
 	  --calib runs/synth/val/calib --json runs/card/val.json
 	$(BIN)/tadp eval --gt runs/synth/val --pred runs/card/val --json runs/card/val-eval.json

@@ -97,8 +97,11 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from tadp.models.training.synth import write_dataset
+    from tadp.models.training.synth import SYNTH_VERSION, is_current, write_dataset
 
+    if args.keep_current and is_current(args.out, args.frames, args.seed):
+        print(f"{args.out} already holds {args.frames} frames (seed {args.seed}) of generator version {SYNTH_VERSION}")
+        return 0
     out = write_dataset(args.out, args.frames, args.seed)
     print(f"wrote {args.frames} frames (seed {args.seed}) to {out}")
     return 0
@@ -674,6 +677,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--out", required=True)
     synth.add_argument("--frames", type=int, required=True)
     synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--keep-current", action="store_true",
+                       help="leave OUT as it is when it already holds these frames from this generator version "
+                            "(its SYNTH.txt says so); otherwise (re)write it, an older version's frames removed")
     synth.set_defaults(run=_synth)
 
     train = commands.add_parser("train", help="train a preset on a KITTI-format folder")

@@ -146,3 +146,29 @@ def test_scan_stats_counts_what_a_direct_count_gives(synth_dir, kitti_dir):
     real = scan_stats(kitti_dir)
     assert real.frames == 7 and sum(real.cars_per_frame) == 11 and real.occlusion.sum() == 11
     assert "points per car, 0-10 m (median, n)" in real.summary()
+    # 8 of the 11 real cars lie 5-45 m away with 30 points or more; every shape statistic counts each of them.
+    assert {key: len(values) for key, values in real.car_shape.items()} == dict.fromkeys(real.car_shape, 8)
+
+
+@pytest.mark.parametrize("yaw", [0.0, math.pi / 2, 2.0])
+def test_car_shape_of_hand_placed_points(yaw):
+    from tadp.models.training.scan_stats import car_shape
+
+    # A 4 x 2 x 1.5 m car box centred 20 m ahead, bottom at z = -1.5; 40 points written in the box frame
+    # (along, across, height above the bottom, reflectance), then turned by the box's yaw.
+    local = np.array([[1.9, 0.0, 1.2, 0.0]] * 10      # end face, upper (1.2 / 1.5 = 0.8), 0.1 m inside, dark
+                     + [[0.0, 0.7, 0.6, 0.9]] * 10    # side, middle (0.4), 0.3 m inside, bright
+                     + [[-1.5, -0.5, 0.3, 0.2]] * 10  # lower (0.2), inside by min(0.5, 0.5) = 0.5
+                     + [[0.5, 0.2, 0.1, 0.04]] * 10)  # below 0.25 m: not a body point; lower, dark
+    c, s = math.cos(yaw), math.sin(yaw)
+    box = np.array([20.0 * c, 20.0 * s, -0.75, 4.0, 2.0, 1.5, yaw])
+    points = np.stack([box[0] + local[:, 0] * c - local[:, 1] * s, box[1] + local[:, 0] * s + local[:, 1] * c,
+                       -1.5 + local[:, 2], local[:, 3]], axis=1).astype(np.float32)
+    shape = car_shape(points, box)
+    assert shape["upper"] == pytest.approx(0.25) and shape["lower"] == pytest.approx(0.5)
+    assert shape["dark"] == pytest.approx(0.5) and shape["bright"] == pytest.approx(0.25)
+    assert shape["inset"] == pytest.approx(0.3, abs=1e-5)  # median of 0.1 x 10, 0.3 x 10, 0.5 x 10
+    assert car_shape(points[:29], box) is None  # too few points
+    far = box.copy()
+    far[:2] *= 3  # 60 m away
+    assert car_shape(points, far) is None

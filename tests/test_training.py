@@ -85,10 +85,32 @@ def test_generator_is_deterministic_and_its_labels_are_consistent(tmp_path):
     assert Calibration.from_file(tmp_path / "calib" / "000000.txt").P2[0, 0] == pytest.approx(721.5377)
 
 
+def test_synth_keep_current_rewrites_only_a_stale_folder(tmp_path, capsys):
+    from tadp.cli import main
+    from tadp.models.training.synth import is_current
+
+    out = tmp_path / "synth"
+    command = ["synth", "--out", str(out), "--frames", "2", "--seed", "5", "--keep-current"]
+    assert main(command) == 0 and is_current(out, 2, 5)
+    first = out / "velodyne" / "000000.bin"
+    written, stamp = first.read_bytes(), first.stat().st_mtime_ns
+    assert main(command) == 0
+    assert "already holds 2 frames" in capsys.readouterr().out and first.stat().st_mtime_ns == stamp
+    # An older version's folder with a frame more: rewritten, the extra frame gone with it.
+    (out / "SYNTH.txt").write_text("tadp synth generator version 4, seed 5, frames 3\n")
+    for sub, suffix in (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt")):
+        (out / sub / f"000002{suffix}").write_text("stale")
+    assert not is_current(out, 2, 5)
+    assert main(command) == 0 and is_current(out, 2, 5)
+    assert sorted(p.name for p in (out / "velodyne").iterdir()) == ["000000.bin", "000001.bin"]
+    assert sorted(p.name for p in (out / "label_2").iterdir()) == ["000000.txt", "000001.txt"]
+    assert first.read_bytes() == written  # the same seed gives the same scene
+
+
 def test_occlusion_level_follows_visibility():
     """A car hidden behind another along the same ray gets a higher occlusion level than the one in front."""
-    found = False
-    for seed in range(40):
+    pairs = []
+    for seed in range(200):
         _, labels = generate_frame(seed)
         cars = [o for o in labels if o.type == "Car"]
         for near in cars:
@@ -96,9 +118,11 @@ def test_occlusion_level_follows_visibility():
                 same_bearing = abs(math.atan2(near.location[0], near.location[2])
                                    - math.atan2(far.location[0], far.location[2])) < 0.02
                 if same_bearing and far.location[2] > near.location[2] + 6 and near.location[2] < 25:
-                    assert far.occluded >= near.occluded
-                    found = True
-    assert found
+                    pairs.append((near.occluded, far.occluded))
+        if len(pairs) >= 3:
+            break
+    assert len(pairs) >= 3
+    assert all(far >= near for near, far in pairs) and any(far > near for near, far in pairs), pairs
 
 
 def test_porous_primitive_passes_some_rays_and_scatters_the_rest():

@@ -9,7 +9,10 @@ two definitions:
 * the share of ground points (within 0.2 m of the lowest point of their 2 m x 2 m cell, that cell at most 1 m
   above the lowest ground expected under a 1.73 m sensor),
 * car bottoms above the local ground (box bottom minus the lowest non-car point within 4 m of its centre),
-* occlusion levels and truncation of the labelled cars, cars and points per frame.
+* occlusion levels and truncation of the labelled cars, cars and points per frame,
+* the shape of a car's points (cars 5-45 m away with at least 30 points inside their box; per car, then the
+  median over cars): the share above 0.6 and below 0.3 of the box height, the share darker than 0.05 and brighter
+  than 0.5, and how far the points more than 0.25 m above the box bottom lie inside the box's nearest side or end.
 
 The real frames are measured, never trained on: this is how the generator is checked against them.
 """
@@ -25,11 +28,13 @@ from tadp.core.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_l
 
 from .sensor_augment import points_in_boxes
 
-__all__ = ["ScanStats", "scan_stats", "format_comparison", "RANGE_BANDS"]
+__all__ = ["ScanStats", "scan_stats", "car_shape", "format_comparison", "RANGE_BANDS"]
 
 RANGE_BANDS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 70.0)
 GROUND_CELL = 2.0
 GROUND_BAND = 0.2
+SHAPE_RANGE = (5.0, 45.0)
+SHAPE_MIN_POINTS = 30
 
 
 @dataclass
@@ -46,6 +51,7 @@ class ScanStats:
     car_bottom_above_ground: list[float] = field(default_factory=list)
     occlusion: np.ndarray = field(default_factory=lambda: np.zeros(4))
     truncated_share: list[float] = field(default_factory=list)
+    car_shape: dict[str, list[float]] = field(default_factory=lambda: {key: [] for key in _SHAPE_ROWS})
 
     def summary(self) -> dict[str, str]:
         """Row name -> formatted value, in a fixed order."""
@@ -63,7 +69,32 @@ class ScanStats:
         occ = self.occlusion / max(self.occlusion.sum(), 1)
         rows["car occlusion 0/1/2/3"] = " / ".join(f"{v:.2f}" for v in occ)
         rows["cars truncated > 0.1 (share)"] = _mean(self.truncated_share, "{:.2f}")
+        for key, row in _SHAPE_ROWS.items():
+            values = self.car_shape[key]
+            rows[row] = _median(values, "{:.2f}") + f" ({len(values)})"
         return rows
+
+
+_SHAPE_ROWS = {"upper": "car points above 0.6 of its height (median share, n cars)",
+               "lower": "car points below 0.3 of its height (median share, n cars)",
+               "dark": "car points with reflectance < 0.05 (median share, n cars)",
+               "bright": "car points with reflectance > 0.5 (median share, n cars)",
+               "inset": "car body points' distance inside the nearest side or end, m (median, n cars)"}
+
+
+def car_shape(points: np.ndarray, box: np.ndarray) -> dict[str, float] | None:
+    """The shape statistics of one car: ``points [N, 4]`` (x, y, z, reflectance) inside its LiDAR box
+    ``box [7]`` (x, y, z, l, w, h, yaw). None when the car is outside 5-45 m or holds fewer than 30 points."""
+    if not SHAPE_RANGE[0] < float(np.hypot(box[0], box[1])) < SHAPE_RANGE[1] or len(points) < SHAPE_MIN_POINTS:
+        return None
+    d = points[:, :3].astype(np.float64) - box[:3]
+    c, s = np.cos(-box[6]), np.sin(-box[6])
+    along, across = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
+    height = (d[:, 2] + box[5] / 2) / box[5]
+    inset = np.minimum(box[3] / 2 - np.abs(along), box[4] / 2 - np.abs(across))[height * box[5] > 0.25]
+    return {"upper": float(np.mean(height > 0.6)), "lower": float(np.mean(height < 0.3)),
+            "dark": float(np.mean(points[:, 3] < 0.05)), "bright": float(np.mean(points[:, 3] > 0.5)),
+            "inset": float(np.median(inset)) if len(inset) else float("nan")}
 
 
 def _median(values, fmt: str) -> str:
@@ -119,6 +150,10 @@ def scan_stats(root: str | Path, frames: list[str] | None = None, classes=("Car"
             if 0 <= obj.occluded <= 3:
                 stats.occlusion[obj.occluded] += 1
             stats.truncated_share.append(float(obj.truncated > 0.1))
+            shape = car_shape(points[mask], box)
+            if shape is not None:
+                for key, value in shape.items():
+                    stats.car_shape[key].append(value)
     return stats
 
 

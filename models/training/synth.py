@@ -5,7 +5,8 @@ degrees; mounted 1.73 m above the road; 0.14 degree azimuth step over the front 
 street: a gently sloped road, kerbs and sidewalks, building walls with pillars, steps and bays, poles, trees,
 bushes, hedges, low walls, fences, grass verges, street furniture (bins, cabinets, benches, bus shelters) and
 unlabelled car-sized boxes (skips, containers, trailers, kiosks), parked rows and traffic of cars built from a
-body, a cabin and four wheels (rays pass under the body between the wheels), vans, pedestrians and cyclists.
+rounded body inside the label box, plates and lamps, a tapered cabin of mostly transparent glass and four wheels
+(rays pass under the body between the wheels), vans, pedestrians and cyclists.
 Foliage is porous: a ray may pass through it or stop anywhere inside it, so it returns a volume of scattered
 points, not a surface. Range noise, dropout (more at range and on glass) and intensity per material follow.
 Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
@@ -25,14 +26,17 @@ import numpy as np
 from tadp.core.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, camera_to_lidar_boxes,
                                 lidar_to_camera_boxes, write_labels)
 
-__all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "SceneObject"]
+__all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "dataset_marker", "is_current",
+           "SceneObject"]
 
 # 2: a car is labelled by the points inside its box as read back from the label file.
 # 3: the azimuth step and the ground's reflectance measured against real KITTI scans (``tadp scan-stats``).
 # 4: hard negatives of a car's size and height (hedges, low walls, fences, street furniture, containers, facade
 #    pillars and bays) and porous foliage, so that clutter is not only walls, poles and solid boxes; parked rows
 #    filled to 5-75 % per street instead of 75 % everywhere.
-SYNTH_VERSION = "4"
+# 5: cars as real scans see them: a rounded body inside the label box, mostly dark paint, retro-reflective
+#    plates and lamps, a tapered cabin whose windows let most rays through.
+SYNTH_VERSION = "5"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
 
@@ -73,10 +77,17 @@ def primitive(x, y, z, l, w, h, yaw, reflectance, glass=0.0, porosity=0.0) -> np
 
 
 def _car_parts(box: np.ndarray, rng: np.random.Generator, van: bool) -> list:
+    """The primitives of a car or van inside its label box ``box`` (LiDAR frame ``x, y, z, l, w, h, yaw``).
+
+    Built the way a 64-beam scan sees a real car (version 5, measured with ``tadp scan-stats``' car-shape rows):
+    a rounded body a few centimetres inside its label box (two crossed boxes chamfer each corner), mostly dark
+    paint, retro-reflective plates and lamps front and back, wheels under it, and a cabin that tapers to a roof,
+    its windows letting most rays through."""
     x, y, z, l, w, h, yaw = box
     bottom = z - h / 2
     c, s = math.cos(yaw), math.sin(yaw)
-    paint = rng.uniform(0.04, 0.6)
+    # HDL-64E intensity on car paint is mostly near zero; a minority of light or metallic paints return more.
+    paint = rng.uniform(0.0, 0.03) if rng.random() < 0.75 else rng.uniform(0.03, 0.5)
 
     def part(dx, dy, z0, z1, pl, pw, reflect, glass=0.0):
         return primitive(x + dx * c - dy * s, y + dx * s + dy * c, bottom + (z0 + z1) / 2, pl, pw, z1 - z0, yaw,
@@ -85,15 +96,34 @@ def _car_parts(box: np.ndarray, rng: np.random.Generator, van: bool) -> list:
     clearance = rng.uniform(0.22, 0.32)
     wheel = rng.uniform(0.58, 0.68)
     body_top = h * (rng.uniform(0.7, 0.8) if van else rng.uniform(0.5, 0.6))
-    parts = [part(0, 0, clearance, body_top, l, w, paint)]
+    body_l, body_w = l * rng.uniform(0.92, 0.97), w * rng.uniform(0.88, 0.95)
+    chamfer = rng.uniform(0.12, 0.25)
+    parts = [part(0, 0, clearance, body_top, body_l, body_w * (1 - chamfer), paint),
+             part(0, 0, clearance, body_top, body_l * (1 - chamfer), body_w, paint)]
+    # Plates and lamps sit 1 cm proud of the body's ends, so they are what the rays hit there.
+    for end in (1, -1):
+        face = end * (body_l / 2 + 0.005)
+        plate_z = clearance + rng.uniform(0.1, 0.25)
+        parts.append(part(face, 0, plate_z, plate_z + 0.12, 0.01, 0.52, rng.uniform(0.7, 0.99)))
+        lamp_z = body_top - rng.uniform(0.08, 0.2)
+        lamp_w = rng.uniform(0.25, 0.4)
+        for side in (1, -1):
+            parts.append(part(face, side * (body_w / 2 - 0.05 - lamp_w / 2), lamp_z - 0.2, lamp_z, 0.01, lamp_w,
+                              rng.uniform(0.5, 0.99)))
     cabin_len = l * (rng.uniform(0.7, 0.85) if van else rng.uniform(0.45, 0.6))
     cabin_shift = -l * (0.05 if van else rng.uniform(0.0, 0.1))
-    parts.append(part(cabin_shift, 0, body_top, h, cabin_len, w * rng.uniform(0.85, 0.95),
-                      rng.uniform(0.03, 0.15), glass=0.5))
+    cabin_w = body_w * rng.uniform(0.85, 0.95)
+    roof = h - rng.uniform(0.04, 0.07)
+    waist = body_top + (roof - body_top) * 0.5
+    glass_reflect = rng.uniform(0.03, 0.15)
+    # Windows: a lower and a narrower, shorter upper half (the windscreen's and rear window's slope).
+    parts.append(part(cabin_shift, 0, body_top, waist, cabin_len, cabin_w, glass_reflect, glass=0.8))
+    parts.append(part(cabin_shift, 0, waist, roof, cabin_len * 0.8, cabin_w * 0.9, glass_reflect, glass=0.8))
+    parts.append(part(cabin_shift, 0, roof, h, cabin_len * 0.75, cabin_w * 0.85, paint))
     for fx in (1, -1):
         for fy in (1, -1):
-            parts.append(part(fx * (l / 2 - 0.15 - wheel / 2), fy * (w / 2 - 0.11), 0.0, wheel, wheel, 0.22,
-                              rng.uniform(0.02, 0.1)))
+            parts.append(part(fx * (body_l / 2 - 0.15 - wheel / 2), fy * (body_w / 2 - 0.11), 0.0, wheel, wheel,
+                              0.22, rng.uniform(0.02, 0.1)))
     return parts
 
 
@@ -419,8 +449,10 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     xyz = _DIRECTIONS * np.where(keep, measured, 0)[..., None]
     intensity = np.clip(reflect * (1 - 0.3 * np.clip(depth / 80, 0, 1)) + rng.normal(0, 0.04, shape), 0, 0.99)
     points = np.concatenate([xyz[keep], intensity[keep][:, None]], axis=1).astype(np.float32)
-    # Visibility is what reached the object first; the label count is what a reader finds inside its box.
-    first_hits = np.array([np.sum(keep & (owner == i)) for i in range(len(objects))])
+    # Visibility is the share of the object's rays that reached it first, before the sensor's dropout (windows
+    # drop most of theirs, and that is not occlusion); the label count is what a reader finds inside its box.
+    reached = np.isfinite(depth) & (depth < MAX_RANGE)
+    first_hits = np.array([np.sum(reached & (owner == i)) for i in range(len(objects))])
     return points, _labels(objects, points, first_hits, would_hit, rng)
 
 
@@ -461,9 +493,29 @@ def _labels(objects: list[SceneObject], points: np.ndarray, first_hits: np.ndarr
     return labels
 
 
+def dataset_marker(frames: int, seed: int) -> str:
+    """The ``SYNTH.txt`` line that names what wrote a folder: this generator's version, the seed, the frames."""
+    return f"tadp synth generator version {SYNTH_VERSION}, seed {seed}, frames {frames}\n"
+
+
+def is_current(out: str | Path, frames: int, seed: int) -> bool:
+    """Whether ``out`` holds ``frames`` scenes from ``seed`` written by this generator version."""
+    marker = Path(out) / "SYNTH.txt"
+    return marker.is_file() and marker.read_text() == dataset_marker(frames, seed)
+
+
 def write_dataset(out: str | Path, frames: int, seed: int, progress: bool = True) -> Path:
-    """Write ``frames`` scenes (seeds ``seed``, ``seed + 1``, ...) as KITTI velodyne/, label_2/, calib/."""
+    """Write ``frames`` scenes (seeds ``seed``, ``seed + 1``, ...) as KITTI velodyne/, label_2/, calib/.
+
+    A folder this generator wrote before (its ``SYNTH.txt``) loses its old frames first, so none of another
+    version's or seed's stay behind; the marker is written last, so an interrupted run leaves none."""
     out = Path(out)
+    marker = out / "SYNTH.txt"
+    if marker.is_file():
+        marker.unlink()
+        for sub, suffix in (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt")):
+            for old in (out / sub).glob(f"{'[0-9]' * 6}{suffix}"):
+                old.unlink()
     for sub in ("velodyne", "label_2", "calib"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     indices = range(frames)
@@ -478,5 +530,5 @@ def write_dataset(out: str | Path, frames: int, seed: int, progress: bool = True
         points.tofile(out / "velodyne" / f"{name}.bin")
         write_labels(out / "label_2" / f"{name}.txt", labels)
         (out / "calib" / f"{name}.txt").write_text(calib_text)
-    (out / "SYNTH.txt").write_text(f"tadp synth generator version {SYNTH_VERSION}, seed {seed}, frames {frames}\n")
+    marker.write_text(dataset_marker(frames, seed))
     return out
