@@ -67,8 +67,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
 
     with tempfile.TemporaryDirectory() as tmp:
         production, profiling = str(Path(tmp) / "model.onnx"), str(Path(tmp) / "profiling.onnx")
-        export_onnx(model, production, frame_points, checkpoint=checkpoint)
-        export_onnx(model, profiling, frame_points, checkpoint=checkpoint, simplify=False)
+        export_onnx(model, production, frame_points, checkpoint=checkpoint, unsimplified_copy=profiling)
         files = {"fp32": production}
         if runtimes:
             from tadp.export.quantize import calibration_clouds, quantize_int8

@@ -162,13 +162,16 @@ def save_checked(model: onnx.ModelProto, path: str | Path, metadata: dict[str, s
 
 def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np.ndarray | torch.Tensor, *,
                 checkpoint: str | Path | None = None, seed: int = 0, stages: bool = False,
-                simplify: bool = True, source: dict[str, str] | None = None) -> ExportReport:
+                simplify: bool = True, source: dict[str, str] | None = None,
+                unsimplified_copy: str | Path | None = None) -> ExportReport:
     """Export ``model`` to ``path``.
 
     ``example_points [N, C]`` (C: the model's point columns) only drive the trace: the number of points is a
     dynamic axis (0 included), and every size downstream of it (voxels, sites, detections) is data-dependent in
     the graph. With ``stages``, the graph also outputs every intermediate stage (for :mod:`tadp.export.parity`).
-    ``source``: where the model's config came from (an OpenPCDet YAML's name and sha256), as ``tadp.source``."""
+    ``source``: where the model's config came from (an OpenPCDet YAML's name and sha256), as ``tadp.source``.
+    ``unsimplified_copy``: also write the same trace unsimplified there (the node names the stage profiler
+    attributes), as ``simplify=False`` would, without tracing twice."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -190,10 +193,25 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
     finally:
         for logger in loggers:
             logger.removeFilter(noise)
-    onnx_model = program.model_proto
+    traced = program.model_proto
+    metadata = _metadata(model, checkpoint, seed, source)
+    if unsimplified_copy is not None:
+        copy = onnx.ModelProto()
+        copy.CopyFrom(traced)
+        _finish(copy, Path(unsimplified_copy), metadata)
     simplifier = "none"
+    onnx_model = traced
     if simplify:
-        onnx_model, simplifier = _simplify(onnx_model)
+        onnx_model, simplifier = _simplify(traced)
+    _finish(onnx_model, path, metadata)
+    operators = dict(collections.Counter(node.op_type for node in onnx_model.graph.node))
+    return ExportReport(path, time.perf_counter() - start, path.stat().st_size, operators, simplifier, metadata)
+
+
+def _finish(onnx_model: onnx.ModelProto, path: Path, metadata: dict[str, str]) -> None:
+    """What every exported graph gets after the trace (and the simplifier): large constant tables as ops, no
+    Casts between index types, the contract's axis names, the standard-domain check, metadata; then saved and
+    checked."""
     uniform_initializers_to_ops(onnx_model)
     drop_index_casts(onnx_model)
     # Name the dynamic output axes as the contract does (the exporter's are generated).
@@ -203,9 +221,6 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
     domains = {node.domain for node in onnx_model.graph.node}
     if not domains <= STANDARD_DOMAINS:
         raise ExportError(f"non-standard operator domains in the graph: {sorted(domains - STANDARD_DOMAINS)}")
-    metadata = _metadata(model, checkpoint, seed, source)
     onnx_model.producer_name = "tadp"
     onnx_model.producer_version = tadp.__version__
     save_checked(onnx_model, path, metadata)
-    operators = dict(collections.Counter(node.op_type for node in onnx_model.graph.node))
-    return ExportReport(path, time.perf_counter() - start, path.stat().st_size, operators, simplifier, metadata)

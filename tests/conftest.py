@@ -45,7 +45,9 @@ def shipped_onnx(tmp_path_factory):
     rng = np.random.default_rng(0)
     points = rng.uniform([0, -40, -3, 0], [70, 40, 1, 1], (20000, 4)).astype(np.float32)
     path = tmp_path_factory.mktemp("shipped") / "tadp_lite_kitti_car.onnx"
-    export_onnx(build_model("tadp_lite_kitti_car", checkpoint), path, points, checkpoint=checkpoint)
+    # The unsimplified copy beside it is what the benchmark profiles (tests/test_export.py holds them equal).
+    export_onnx(build_model("tadp_lite_kitti_car", checkpoint), path, points, checkpoint=checkpoint,
+                unsimplified_copy=path.with_suffix(".unsimplified.onnx"))
     return path, checkpoint
 
 

@@ -24,23 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "checkpoints" / "tadp_lite_kitti_car.safetensors"
 
 
-@pytest.fixture(scope="module")
-def tiny_onnx(tmp_path_factory):
-    path = tmp_path_factory.mktemp("export") / "tiny.onnx"
-    rng = np.random.default_rng(0)
-    points = rng.uniform([0, -25, -3, 0], [51, 25, 1, 1], (3000, 4)).astype(np.float32)
-    report = export_onnx(build_model("tiny"), path, points)
-    return path, report
-
-
-def test_contract_operators_and_opset(tiny_onnx):
-    path, report = tiny_onnx
+def test_contract_operators_and_opset(shipped_onnx):
+    path, _ = shipped_onnx
     model = onnx.load(str(path))
     onnx.checker.check_model(model, full_check=True)
     assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
     assert [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] == [18]
     assert not any(n.op_type == "DeformConv" for n in model.graph.node)  # DCN is grid_sample + GEMM
-    assert "GridSample" in report.operators and "NonZero" in report.operators
+    operators = {n.op_type for n in model.graph.node}
+    assert "GridSample" in operators and "NonZero" in operators
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     check_contract(session)
     (points,) = session.get_inputs()
@@ -48,6 +40,23 @@ def test_contract_operators_and_opset(tiny_onnx):
     assert [(o.name, o.type) for o in session.get_outputs()] == [
         ("boxes", "tensor(float)"), ("scores", "tensor(float)"), ("labels", "tensor(int64)")]
     assert session.get_outputs()[0].shape == ["num_detections", 7]
+
+
+def test_unsimplified_copy_is_the_same_graph_before_simplification(shipped_onnx, kitti_dir):
+    """The benchmark's profiling file comes from the production file's own trace: same contract and metadata,
+    more nodes (the exporter's, not the simplifier's), and the same outputs."""
+    path, _ = shipped_onnx
+    copy = path.with_suffix(".unsimplified.onnx")
+    simplified, unsimplified = onnx.load(str(path)), onnx.load(str(copy))
+    assert {p.key: p.value for p in unsimplified.metadata_props} == {p.key: p.value for p in simplified.metadata_props}
+    assert len(unsimplified.graph.node) > len(simplified.graph.node)
+    sessions = [ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for p in (path, copy)]
+    check_contract(sessions[1])
+    points = load_frame(kitti_dir, "000008")
+    a, b = (s.run(None, {"points": points}) for s in sessions)
+    assert len(a[0]) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5)
 
 
 def test_contract_violations_are_typed(tmp_path):
@@ -64,20 +73,23 @@ def test_contract_violations_are_typed(tmp_path):
         check_contract(session)
 
 
-def test_metadata_carries_what_the_runtime_needs(tiny_onnx):
-    path, _ = tiny_onnx
+def test_metadata_carries_what_the_runtime_needs(shipped_onnx):
+    from tadp.export.onnx_export import file_sha256
+
+    path, checkpoint = shipped_onnx
+    assert checkpoint is not None, "the shipped checkpoint is committed"
     detector = Detector(path, threads=1)
     meta = detector.metadata
-    assert meta.preset == "tiny" and meta.class_names == ("Car",)
-    assert meta.point_range == (0.0, -25.6, -3.0, 51.2, 25.6, 1.0) and meta.voxel_size == (0.2, 0.2, 0.1)
-    assert "NOT TRAINED" in meta.weights and meta.checkpoint_sha256 == ""
+    assert meta.preset == "tadp_lite_kitti_car" and meta.class_names == ("Car",)
+    assert meta.point_range == (0.0, -40.0, -3.0, 70.4, 40.0, 1.0) and meta.voxel_size == (0.1, 0.1, 0.1)
+    assert meta.weights == f"trained checkpoint {checkpoint.name}" and meta.checkpoint_sha256 == file_sha256(checkpoint)
     assert {"torch", "onnx", "onnxruntime", "onnxsim", "opset"} <= set(meta.versions)
     assert json.loads(meta.raw["tadp.anchors"])[0]["size"] == [3.9, 1.6, 1.56]
     assert meta.nms_iou == 0.01 and meta.max_detections == 100
 
 
-def test_runtime_runs_without_torch(tiny_onnx, kitti_dir):
-    path, _ = tiny_onnx
+def test_runtime_runs_without_torch(shipped_onnx, kitti_dir):
+    path, _ = shipped_onnx
     code = (
         "import sys, numpy as np\n"
         "from tadp.runtime.detector import Detector\n"
@@ -90,27 +102,13 @@ def test_runtime_runs_without_torch(tiny_onnx, kitti_dir):
     assert out.stdout.split()[0] == "17238"
 
 
-def test_runtime_rejects_malformed_points(tiny_onnx):
-    detector = Detector(tiny_onnx[0], threads=1)
+def test_runtime_rejects_malformed_points(shipped_onnx):
+    detector = Detector(shipped_onnx[0], threads=1)
     for bad in (np.zeros((10, 3), np.float32), np.zeros(8, np.float32), np.array([["a"] * 4])):
         with pytest.raises(InputError):
             detector.detect(bad)
     assert detector.detect(np.zeros((0, 4), np.float32)).boxes == []
     assert detector.detect(np.zeros((5, 6), np.float64)).num_points == 5  # extra columns dropped
-
-
-def _parity(kitti_dir, tmp_path, preset, checkpoint, robustness=True, frames=FRAMES):
-    model = build_model(preset, checkpoint)
-    clouds = {f: load_frame(kitti_dir, f) for f in frames}
-    if robustness:
-        clouds |= robustness_clouds(clouds["000008"], np.random.default_rng(0))
-    path = tmp_path / f"{preset}.onnx"
-    # Exported with one input (frame 000008), validated on every other cloud.
-    export_onnx(model, path, clouds["000008"], checkpoint=checkpoint)
-    report = run_parity(path, clouds, checkpoint=checkpoint, workdir=tmp_path)
-    print(report.summary())
-    assert report.ok, report.summary()
-    return report
 
 
 def test_the_stages_adapter_leads_with_the_models_own_predictions(kitti_dir):
@@ -130,9 +128,14 @@ def test_the_stages_adapter_leads_with_the_models_own_predictions(kitti_dir):
         assert a.dtype == b.dtype and torch.equal(a, b)
 
 
-def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
-    checkpoint = SHIPPED if SHIPPED.exists() else None
-    report = _parity(kitti_dir, tmp_path, "tadp_lite_kitti_car", checkpoint)
+def test_parity_of_the_shipped_model(kitti_dir, shipped_onnx, tmp_path):
+    # The session's shipped file, exported with a generated cloud: every real frame is one it never saw.
+    path, checkpoint = shipped_onnx
+    clouds = {f: load_frame(kitti_dir, f) for f in FRAMES}
+    clouds |= robustness_clouds(clouds["000008"], np.random.default_rng(0))
+    report = run_parity(path, clouds, checkpoint=checkpoint, workdir=tmp_path)
+    print(report.summary())
+    assert report.ok, report.summary()
     if checkpoint is not None:  # a trained model must actually find cars on the real frames
         assert sum(c.boxes_torch for c in report.clouds if c.name in FRAMES) > 0
 
@@ -140,4 +143,11 @@ def test_parity_of_the_shipped_model(kitti_dir, tmp_path):
 def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
     # The same graph code as the shipped model (all seven frames and the odd clouds above) at the paper's sizes:
     # the camera-view frame and the full sweep with the most voxels.
-    _parity(kitti_dir, tmp_path, "tadp_kitti_car", None, robustness=False, frames=("000008", "000005"))
+    clouds = {f: load_frame(kitti_dir, f) for f in ("000008", "000005")}
+    path = tmp_path / "tadp_kitti_car.onnx"
+    export_onnx(build_model("tadp_kitti_car"), path, clouds["000008"])  # exported with one, validated on both
+    props = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    assert "NOT TRAINED" in props["tadp.weights"] and props["tadp.checkpoint_sha256"] == ""
+    report = run_parity(path, clouds, workdir=tmp_path)
+    print(report.summary())
+    assert report.ok, report.summary()

@@ -40,10 +40,10 @@ def test_sweep_counts_found_and_false_positives_by_hand():
     np.testing.assert_allclose([r["f1"] for r in rows], [0.8, 1.0, 2 / 3, 0.0])
 
 
-def test_operating_threshold_travels_from_checkpoint_to_runtime(tmp_path):
+def test_operating_threshold_travels_from_checkpoint_to_runtime(shipped_onnx, tmp_path):
+    from safetensors import safe_open
     from safetensors.torch import save_file
 
-    from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
 
     model = build_model("tiny", seed=0)
@@ -55,13 +55,17 @@ def test_operating_threshold_travels_from_checkpoint_to_runtime(tmp_path):
     loaded = build_model("tiny", checkpoint)  # the tensors are unchanged by the record
     for key, value in model.state_dict().items():
         torch.testing.assert_close(loaded.state_dict()[key], value, rtol=0, atol=0)
-    rng = np.random.default_rng(0)
-    points = rng.uniform([0, -25, -3, 0], [50, 25, 1, 1], (3000, 4)).astype(np.float32)
-    path = tmp_path / "tiny.onnx"
-    export_onnx(loaded, path, points, checkpoint=checkpoint)
-    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
-    assert json.loads(props["tadp.operating_threshold"])["value"] == 0.35
-    assert Detector(path, threads=1).post.operating_threshold == 0.35
+    with safe_open(str(checkpoint), "pt") as f:
+        assert json.loads(f.metadata()["tadp.operating_threshold"]) == record
+    # The shipped checkpoint carries the record `tadp export --record-in-checkpoint` wrote into it; the session's
+    # file, exported from that checkpoint, carries it on, and the runtime applies it.
+    path, shipped = shipped_onnx
+    assert shipped is not None, "the shipped checkpoint is committed"
+    with safe_open(str(shipped), "pt") as f:
+        recorded = json.loads(f.metadata()["tadp.operating_threshold"])
+    props = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    assert json.loads(props["tadp.operating_threshold"]) == recorded
+    assert Detector(path, threads=1).post.operating_threshold == recorded["value"]
 
 
 def test_runtime_applies_the_operating_threshold(shipped_onnx, kitti_dir, tmp_path):
