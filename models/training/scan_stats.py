@@ -26,7 +26,7 @@ import numpy as np
 
 from tadp.core.kitti import Calibration, camera_to_lidar_boxes, fov_mask, read_labels, read_points
 
-from .sensor_augment import points_in_boxes
+from .sensor_augment import box_frame, points_in_boxes
 
 __all__ = ["ScanStats", "scan_stats", "car_shape", "format_comparison", "RANGE_BANDS"]
 
@@ -84,17 +84,16 @@ _SHAPE_ROWS = {"upper": "car points above 0.6 of its height (median share, n car
 
 def car_shape(points: np.ndarray, box: np.ndarray) -> dict[str, float] | None:
     """The shape statistics of one car: ``points [N, 4]`` (x, y, z, reflectance) inside its LiDAR box
-    ``box [7]`` (x, y, z, l, w, h, yaw). None when the car is outside 5-45 m or holds fewer than 30 points."""
+    ``box [7]`` (x, y, z, l, w, h, yaw). None when the car is outside 5-45 m or holds fewer than 30 points;
+    ``inset`` is left out when no point lies 0.25 m above the box bottom."""
     if not SHAPE_RANGE[0] < float(np.hypot(box[0], box[1])) < SHAPE_RANGE[1] or len(points) < SHAPE_MIN_POINTS:
         return None
-    d = points[:, :3].astype(np.float64) - box[:3]
-    c, s = np.cos(-box[6]), np.sin(-box[6])
-    along, across = d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c
-    height = (d[:, 2] + box[5] / 2) / box[5]
+    along, across, up = (axis[0] for axis in box_frame(points, box[None]))
+    height = (up + box[5] / 2) / box[5]
     inset = np.minimum(box[3] / 2 - np.abs(along), box[4] / 2 - np.abs(across))[height * box[5] > 0.25]
-    return {"upper": float(np.mean(height > 0.6)), "lower": float(np.mean(height < 0.3)),
-            "dark": float(np.mean(points[:, 3] < 0.05)), "bright": float(np.mean(points[:, 3] > 0.5)),
-            "inset": float(np.median(inset)) if len(inset) else float("nan")}
+    shape = {"upper": float(np.mean(height > 0.6)), "lower": float(np.mean(height < 0.3)),
+             "dark": float(np.mean(points[:, 3] < 0.05)), "bright": float(np.mean(points[:, 3] > 0.5))}
+    return shape | ({"inset": float(np.median(inset))} if len(inset) else {})
 
 
 def _median(values, fmt: str) -> str:

@@ -59,16 +59,21 @@ def sensor_noise(sample: Sample, rng: np.random.Generator, noise: SensorNoise = 
     return Sample(sample.frame, points, sample.gt_boxes, sample.gt_labels, sample.ignore_boxes)
 
 
+def box_frame(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``[N, >=3]`` points in the frames of ``[B, 7]`` boxes (x, y, z, l, w, h, yaw): ``(along, across, up)``,
+    each ``[B, N]`` float64, from the box centre along its heading, to its left, and up."""
+    d = points[None, :, :3].astype(np.float64) - boxes[:, None, :3]
+    c, s = np.cos(-boxes[:, 6])[:, None], np.sin(-boxes[:, 6])[:, None]
+    return d[..., 0] * c - d[..., 1] * s, d[..., 0] * s + d[..., 1] * c, d[..., 2]
+
+
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """``[N, >=3]`` points, ``[B, 7]`` boxes (x, y, z, l, w, h, yaw) -> ``[B, N]`` bool: point inside box."""
     if len(boxes) == 0:
         return np.zeros((0, len(points)), bool)
-    d = points[None, :, :3].astype(np.float64) - boxes[:, None, :3]
-    c, s = np.cos(-boxes[:, 6])[:, None], np.sin(-boxes[:, 6])[:, None]
-    u = d[..., 0] * c - d[..., 1] * s
-    v = d[..., 0] * s + d[..., 1] * c
+    u, v, w = box_frame(points, boxes)
     return ((np.abs(u) <= boxes[:, 3:4] / 2) & (np.abs(v) <= boxes[:, 4:5] / 2)
-            & (np.abs(d[..., 2]) <= boxes[:, 5:6] / 2))
+            & (np.abs(w) <= boxes[:, 5:6] / 2))
 
 
 class ObjectDatabase:
