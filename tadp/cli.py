@@ -118,6 +118,18 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _average_weights(args: argparse.Namespace) -> int:
+    from tadp.models.training.weight_average import WeightAverageError, average_checkpoints
+
+    try:
+        out = average_checkpoints(args.first, args.second, args.weight, args.out)
+    except (WeightAverageError, FileNotFoundError) as error:
+        raise SystemExit(f"tadp {args.command}: {error}") from None
+    print(f"wrote {out}: {1 - args.weight:g} x {args.first} + {args.weight:g} x {args.second} "
+          f"(choose its operating threshold again: tadp export --choose-threshold-on DIR)")
+    return 0
+
+
 DEFAULT_PRESET = "tadp_lite_kitti_car"
 OPENPCDET_HELP = ("an OpenPCDet model config (e.g. cfgs/kitti_models/second.yaml; _BASE_CONFIG_ found beside it or "
                   "above) instead of --preset; --checkpoint is then its .pth (model_state loaded strictly)")
@@ -706,6 +718,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="paste objects from other training frames up to this many per frame (0: off)")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
     train.set_defaults(run=_train)
+
+    average = commands.add_parser(
+        "average-weights", help="interpolate two checkpoints of one preset: (1 - w) x FIRST + w x SECOND")
+    average.add_argument("--first", required=True, help=".safetensors checkpoint (e.g. the model fine-tuned from)")
+    average.add_argument("--second", required=True,
+                         help=".safetensors checkpoint (e.g. the fine-tuned one; its optimizer moments and "
+                              "training record go with the result)")
+    average.add_argument("--weight", type=float, required=True, help="w in [0, 1], the second checkpoint's share")
+    average.add_argument("--out", required=True, help="the averaged .safetensors checkpoint")
+    average.set_defaults(run=_average_weights)
     return parser
 
 

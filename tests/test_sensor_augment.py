@@ -159,7 +159,8 @@ def test_car_shape_of_hand_placed_points(yaw):
     local = np.array([[1.9, 0.0, 1.2, 0.0]] * 10      # end face, upper (1.2 / 1.5 = 0.8), 0.1 m inside, dark
                      + [[0.0, 0.7, 0.6, 0.9]] * 10    # side, middle (0.4), 0.3 m inside, bright
                      + [[-1.5, -0.5, 0.3, 0.2]] * 10  # lower (0.2), inside by min(0.5, 0.5) = 0.5
-                     + [[0.5, 0.2, 0.1, 0.04]] * 10)  # below 0.25 m: not a body point; lower, dark
+                     + [[0.5, 0.2, 0.1, 0.04]] * 5    # below 0.25 m: not a body point; lower, dark
+                     + [[0.5, 0.2, 0.05, 0.04]] * 5)  # the same, and within 0.1 m of the bottom
     c, s = math.cos(yaw), math.sin(yaw)
     box = np.array([20.0 * c, 20.0 * s, -0.75, 4.0, 2.0, 1.5, yaw])
     points = np.stack([box[0] + local[:, 0] * c - local[:, 1] * s, box[1] + local[:, 0] * s + local[:, 1] * c,
@@ -168,6 +169,7 @@ def test_car_shape_of_hand_placed_points(yaw):
     assert shape["upper"] == pytest.approx(0.25) and shape["lower"] == pytest.approx(0.5)
     assert shape["dark"] == pytest.approx(0.5) and shape["bright"] == pytest.approx(0.25)
     assert shape["inset"] == pytest.approx(0.3, abs=1e-5)  # median of 0.1 x 10, 0.3 x 10, 0.5 x 10
+    assert shape["bottom"] == pytest.approx(0.125)
     assert car_shape(points[:29], box) is None  # too few points
     far = box.copy()
     far[:2] *= 3  # 60 m away

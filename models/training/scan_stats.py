@@ -79,6 +79,7 @@ _SHAPE_ROWS = {"upper": "car points above 0.6 of its height (median share, n car
                "lower": "car points below 0.3 of its height (median share, n cars)",
                "dark": "car points with reflectance < 0.05 (median share, n cars)",
                "bright": "car points with reflectance > 0.5 (median share, n cars)",
+               "bottom": "car points within 0.1 m of the box bottom (median share, n cars)",
                "inset": "car body points' distance inside the nearest side or end, m (median, n cars)"}
 
 
@@ -92,7 +93,8 @@ def car_shape(points: np.ndarray, box: np.ndarray) -> dict[str, float] | None:
     height = (up + box[5] / 2) / box[5]
     inset = np.minimum(box[3] / 2 - np.abs(along), box[4] / 2 - np.abs(across))[height * box[5] > 0.25]
     shape = {"upper": float(np.mean(height > 0.6)), "lower": float(np.mean(height < 0.3)),
-             "dark": float(np.mean(points[:, 3] < 0.05)), "bright": float(np.mean(points[:, 3] > 0.5))}
+             "dark": float(np.mean(points[:, 3] < 0.05)), "bright": float(np.mean(points[:, 3] > 0.5)),
+             "bottom": float(np.mean(height * box[5] < 0.1))}
     return shape | ({"inset": float(np.median(inset))} if len(inset) else {})
 
 
