@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 
@@ -87,8 +88,10 @@ def test_averaged_checkpoint_loads_resumes_and_drops_the_thresholds(fine_tuned_p
         metadata = f.metadata()
     assert metadata["preset"] == "tiny" and "tadp.operating_threshold" not in metadata
     record = json.loads(out.with_suffix(".json").read_text())
+    digest = {end: hashlib.sha256(end.read_bytes()).hexdigest() for end in (first, second)}
     assert record["step"] == 2 and record["weight_average"] == {
-        "first": str(first), "second": str(second), "weight_of_second": 0.75, "first_step": 1, "second_step": 2}
+        "first": str(first), "second": str(second), "weight_of_second": 0.75, "first_step": 1, "second_step": 2,
+        "first_sha256": digest[first], "second_sha256": digest[second]}
     assert out.with_suffix(".optim.safetensors").read_bytes() == second.with_suffix(".optim.safetensors").read_bytes()
     build_model("tiny", out)  # strict load
     logs = []
