@@ -108,12 +108,16 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from tadp.models.training.sensor_augment import SensorNoise
     from tadp.models.training.train import TrainConfig, train
 
     config = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, lr_decay=args.lr_decay,
                          lr_decay_every=args.lr_decay_every, seed=args.seed, threads=args.threads,
                          max_minutes=args.max_minutes, val_frames=args.val_frames, precision=args.precision,
-                         gt_sampling_target=args.gt_sampling, max_steps=args.max_steps)
+                         gt_sampling_target=args.gt_sampling, max_steps=args.max_steps,
+                         noise=replace(SensorNoise(), object_dropout=args.object_dropout))
     train(args.preset, args.data, args.out, config, resume=args.resume, val_data=args.val)
     return 0
 
@@ -716,6 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "auto: bf16 where the CPU has native bf16 (AMX or AVX-512 BF16), else fp32")
     train.add_argument("--gt-sampling", type=int, default=15,
                        help="paste objects from other training frames up to this many per frame (0: off)")
+    train.add_argument("--object-dropout", type=float, default=0.0,
+                       help="chance per labelled object that its points are thinned by up to half and one of its "
+                            "six face pyramids emptied (SE-SSD's shape-aware dropout; 0: off)")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
     train.set_defaults(run=_train)
 

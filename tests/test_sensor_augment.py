@@ -174,3 +174,52 @@ def test_car_shape_of_hand_placed_points(yaw):
     far = box.copy()
     far[:2] *= 3  # 60 m away
     assert car_shape(points, far) is None
+
+
+@pytest.mark.parametrize("yaw", [0.0, math.pi / 2, 2.0])
+def test_face_pyramid_by_hand(yaw):
+    from tadp.models.training.sensor_augment import face_pyramid
+
+    # A 4 x 2 x 1.5 m box; one point near the centre of each face, written in the box frame, then turned.
+    local = np.array([[1.8, 0.1, 0.0], [-1.8, -0.1, 0.1], [0.2, 0.9, 0.0], [-0.2, -0.9, 0.1],
+                      [0.3, 0.1, 0.7], [-0.3, 0.1, -0.7],
+                      [1.5, 0.0, 0.5]])  # 1.5 / 2 = 0.75 along against 0.5 / 0.75 = 0.67 up: the front pyramid
+    c, s = math.cos(yaw), math.sin(yaw)
+    box = np.array([10.0, -3.0, -0.9, 4.0, 2.0, 1.5, yaw])
+    points = np.stack([box[0] + local[:, 0] * c - local[:, 1] * s, box[1] + local[:, 0] * s + local[:, 1] * c,
+                       box[2] + local[:, 2]], axis=1)
+    assert face_pyramid(points, box).tolist() == [0, 1, 2, 3, 4, 5, 0]
+
+
+def test_object_dropout_thins_and_empties_one_pyramid_of_chosen_boxes_only():
+    from tadp.models.training.sensor_augment import face_pyramid, object_dropout
+
+    rng = np.random.default_rng(3)
+    boxes = np.array([[10.0, 0.0, -0.9, 4.0, 2.0, 1.5, 0.3], [20.0, 5.0, -0.9, 4.0, 2.0, 1.5, -1.0]])
+    # Points scattered around each box (some fall outside the turned box: points_in_boxes decides membership).
+    inside = [box[:3] + rng.uniform(-0.45, 0.45, (600, 3)) * box[3:6] for box in boxes]
+    background = rng.uniform([0, -20, -2], [40, 20, 1], (500, 3))
+    xyz = np.concatenate(inside + [background])
+    points = np.concatenate([xyz, rng.uniform(0, 1, (len(xyz), 1))], axis=1).astype(np.float32)
+    sample = Sample("x", points, boxes, np.zeros(2, np.int64), np.zeros((0, 7)))
+    member = points_in_boxes(points, boxes)
+
+    untouched = object_dropout(sample, np.random.default_rng(0), SensorNoise(object_dropout=0.0))
+    assert untouched is sample
+    out = object_dropout(sample, np.random.default_rng(0), SensorNoise(object_dropout=1.0,
+                                                                       object_thinning=(0.0, 0.0)))
+    assert out.gt_boxes is boxes and out.gt_labels is sample.gt_labels
+    kept = {tuple(p) for p in out.points}
+    outside = points[~member.any(axis=0)]
+    assert all(tuple(p) in kept for p in outside), "points outside every box stay"
+    for box, mask in zip(boxes, member):
+        faces = face_pyramid(points[mask], box)
+        left = np.array([tuple(p) in kept for p in points[mask]])
+        emptied = set(faces[~left].tolist())
+        assert len(emptied) == 1, "without thinning, exactly one pyramid loses its points"
+        assert (left == (faces != emptied.pop())).all()
+    # Thinning alone removes about the drawn share: here 40 % of the box points.
+    thinned = object_dropout(sample, np.random.default_rng(1), SensorNoise(object_dropout=1.0,
+                                                                           object_thinning=(0.4, 0.4)))
+    dropped = 1 - points_in_boxes(thinned.points, boxes).sum() / member.sum()
+    assert 0.4 < dropped < 0.4 + 1 / 6 + 0.1  # 40 % thinned, plus one pyramid of the rest

@@ -5,6 +5,10 @@
   inside a pasted box are removed first, so nothing floats through it.
 * :func:`sensor_noise`: beam dropout (a 64-beam scan thinned to its even or odd 32 beams), random point dropout,
   reflectance scaled and jittered (sensors and materials differ in calibration).
+* :func:`object_dropout`: SE-SSD's shape-aware augmentation in its dropout and sparsify parts (Zheng et al.,
+  CVPR 2021): a labelled object's points thinned, and the points of one of its six face pyramids removed, so
+  that a model does not learn that a car is a complete, dense shell (real cars return fewer points than
+  generated ones at every range up to 40 m: ``tadp scan-stats``).
 
 All take and return :class:`~tadp.models.training.dataset.Sample` in the sensor frame, before the global flip /
 rotation / scaling of :func:`~tadp.models.training.dataset.augment`.
@@ -20,7 +24,8 @@ from tadp.core.geometry import bev_overlap
 
 from .dataset import KittiDataset, Sample
 
-__all__ = ["SensorNoise", "ObjectDatabase", "sensor_noise", "points_in_boxes", "beam_index"]
+__all__ = ["SensorNoise", "ObjectDatabase", "sensor_noise", "object_dropout", "face_pyramid", "points_in_boxes",
+           "beam_index"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,10 @@ class SensorNoise:
     point_dropout: tuple[float, float] = (0.0, 0.15)  # share of points dropped, uniform in this range
     reflectance_scale: tuple[float, float] = (0.8, 1.2)
     reflectance_noise: float = 0.03  # standard deviation, added after scaling, then clipped to [0, 1)
+    # object_dropout: chance per labelled object that its points are thinned (a share uniform in
+    # object_thinning dropped) and the points of one of its six face pyramids (chosen uniformly) removed.
+    object_dropout: float = 0.0
+    object_thinning: tuple[float, float] = (0.0, 0.5)
 
 
 def beam_index(points: np.ndarray, elevations: np.ndarray) -> np.ndarray:
@@ -57,6 +66,37 @@ def sensor_noise(sample: Sample, rng: np.random.Generator, noise: SensorNoise = 
                                                                                 len(points))
     points[:, 3] = np.clip(scaled, 0.0, 0.99)
     return Sample(sample.frame, points, sample.gt_boxes, sample.gt_labels, sample.ignore_boxes)
+
+
+def face_pyramid(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """``[N]`` index 0-5 of the face pyramid of ``box [7]`` (x, y, z, l, w, h, yaw) each point lies in: the
+    pyramids have the box centre as apex and a face as base (0 / 1: front / back end, 2 / 3: left / right side,
+    4 / 5: top / bottom), i.e. the axis where the point's coordinate relative to the half-size is largest."""
+    along, across, up = (axis[0] for axis in box_frame(points, box[None]))
+    scaled = np.stack([along / (box[3] / 2), across / (box[4] / 2), up / (box[5] / 2)])  # [3, N]
+    axis = np.argmax(np.abs(scaled), axis=0)
+    negative = np.take_along_axis(scaled, axis[None], 0)[0] < 0
+    return 2 * axis + negative
+
+
+def object_dropout(sample: Sample, rng: np.random.Generator, noise: SensorNoise) -> Sample:
+    """Each labelled box (``gt_boxes``), with probability ``noise.object_dropout``: a share uniform in
+    ``noise.object_thinning`` of its points dropped, and every point of one face pyramid
+    (:func:`face_pyramid`) removed. Points outside the chosen boxes and all labels are unchanged."""
+    if noise.object_dropout <= 0 or len(sample.gt_boxes) == 0 or len(sample.points) == 0:
+        return sample
+    chosen = np.flatnonzero(rng.random(len(sample.gt_boxes)) < noise.object_dropout)
+    if len(chosen) == 0:
+        return sample
+    points = sample.points
+    keep = np.ones(len(points), bool)
+    inside = points_in_boxes(points, sample.gt_boxes[chosen])
+    for box, mask in zip(sample.gt_boxes[chosen], inside):
+        rows = np.flatnonzero(mask)
+        thinned = rng.random(len(rows)) < rng.uniform(*noise.object_thinning)
+        emptied = face_pyramid(points[rows], box) == rng.integers(0, 6)
+        keep[rows[thinned | emptied]] = False
+    return Sample(sample.frame, points[keep], sample.gt_boxes, sample.gt_labels, sample.ignore_boxes)
 
 
 def box_frame(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ from ..heads import HeadMaps
 from .dataset import KittiDataset, Sample, augment
 from .giou import giou_loss
 from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
-from .sensor_augment import ObjectDatabase, SensorNoise, sensor_noise
+from .sensor_augment import ObjectDatabase, SensorNoise, object_dropout, sensor_noise
 from .synth import ELEVATIONS
 from .targets import assign_targets, direction_targets
 
@@ -276,10 +276,12 @@ def _data_source(data: str | Path) -> str | None:
 
 def training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
                      rng: np.random.Generator) -> Sample:
-    """Ground-truth sampling, sensor noise (beam dropout against the generator's HDL-64E elevations), then the
-    global flip / rotation / scaling."""
+    """Ground-truth sampling, object dropout (when on), sensor noise (beam dropout against the generator's
+    HDL-64E elevations), then the global flip / rotation / scaling."""
     if database is not None:
         sample = database.paste(sample, rng, config.gt_sampling_target)
+    if config.noise.object_dropout > 0:  # off, the random stream is the one earlier runs drew
+        sample = object_dropout(sample, rng, config.noise)
     return augment(sensor_noise(sample, rng, config.noise, ELEVATIONS), rng)
 
 
