@@ -122,6 +122,13 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
+    return value
+
+
 def _average_weights(args: argparse.Namespace) -> int:
     from tadp.models.training.weight_average import WeightAverageError, average_checkpoints
 
@@ -720,7 +727,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "auto: bf16 where the CPU has native bf16 (AMX or AVX-512 BF16), else fp32")
     train.add_argument("--gt-sampling", type=int, default=15,
                        help="paste objects from other training frames up to this many per frame (0: off)")
-    train.add_argument("--object-dropout", type=float, default=0.0,
+    train.add_argument("--object-dropout", type=_probability, default=0.0,
                        help="chance per labelled object that its points are thinned by up to half and one of its "
                             "six face pyramids emptied (SE-SSD's shape-aware dropout; 0: off)")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
@@ -732,7 +739,8 @@ def build_parser() -> argparse.ArgumentParser:
     average.add_argument("--second", required=True,
                          help=".safetensors checkpoint (e.g. the fine-tuned one; its optimizer moments and "
                               "training record go with the result)")
-    average.add_argument("--weight", type=float, required=True, help="w in [0, 1], the second checkpoint's share")
+    average.add_argument("--weight", type=_probability, required=True,
+                         help="w in [0, 1], the second checkpoint's share")
     average.add_argument("--out", required=True, help="the averaged .safetensors checkpoint")
     average.set_defaults(run=_average_weights)
     return parser

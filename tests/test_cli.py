@@ -49,3 +49,16 @@ def test_detect_with_the_onnx_backend_never_imports_torch(shipped_onnx, kitti_di
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads(out.stdout)["results"][0]["num_points"] == 17238
+
+
+@pytest.mark.parametrize("argv", [
+    ["train", "--data", "nowhere", "--object-dropout", "1.5"],
+    ["train", "--data", "nowhere", "--object-dropout", "-0.1"],
+    ["average-weights", "--first", "a.safetensors", "--second", "b.safetensors", "--weight", "2", "--out", "c"],
+])
+def test_shares_outside_zero_to_one_are_refused_before_anything_runs(argv, capsys):
+    from tadp.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and "must lie in [0, 1]" in capsys.readouterr().err

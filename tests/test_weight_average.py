@@ -111,6 +111,8 @@ def test_average_of_two_presets_is_refused(fine_tuned_pair, tmp_path):
     save_checkpoint(other, build_model("tadp_lite_kitti_car"), None, {"step": 0})
     with pytest.raises(WeightAverageError, match="preset 'tiny'"):
         average_checkpoints(first, other, 0.5, tmp_path / "out.safetensors")
+    with pytest.raises(WeightAverageError, match="one of the checkpoints averaged"):
+        average_checkpoints(first, first.parent / ".." / first.parent.name / first.name, 0.5, first)
     with pytest.raises(SystemExit, match="tadp average-weights: .*missing.safetensors"):
         main(["average-weights", "--first", str(tmp_path / "missing.safetensors"), "--second", str(first),
               "--weight", "0.5", "--out", str(tmp_path / "out.safetensors")])

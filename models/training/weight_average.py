@@ -63,6 +63,8 @@ def average_checkpoints(first: str | Path, second: str | Path, weight: float, ou
     from safetensors.torch import load_file, save_file
 
     first, second, out = Path(first), Path(second), Path(out)
+    if out.resolve() in (first.resolve(), second.resolve()):
+        raise WeightAverageError(f"{out} is one of the checkpoints averaged: write the average elsewhere")
     meta_a, meta_b = _metadata(first), _metadata(second)
     if meta_a.get("preset") != meta_b.get("preset"):
         raise WeightAverageError(f"{first} is preset {meta_a.get('preset')!r}, {second} is {meta_b.get('preset')!r}")
