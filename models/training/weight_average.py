@@ -57,9 +57,8 @@ def average_checkpoints(first: str | Path, second: str | Path, weight: float, ou
     Beside it, as the training loop writes them: ``<stem>.optim.safetensors``, the second checkpoint's Adam
     moments (the later run's, which a resumed run continues), and ``<stem>.json``, the second checkpoint's
     training record with a ``weight_average`` entry naming both ends (path, step, SHA-256 of the file) and the
-    weight. The operating threshold
-    recorded in either end belongs to that end's scores: it is not carried over (choose it again with
-    ``tadp export --choose-threshold-on``)."""
+    weight. The operating threshold recorded in either end belongs to that end's scores: it is not carried over
+    (choose it again with ``tadp export --choose-threshold-on``)."""
     from safetensors.torch import load_file, save_file
 
     first, second, out = Path(first), Path(second), Path(out)
@@ -79,7 +78,7 @@ def average_checkpoints(first: str | Path, second: str | Path, weight: float, ou
     record = json.loads(record_path.read_text()) if record_path is not None else {}
     # Paths change (a committed checkpoint is overwritten by its successor); the digests name the ends for good.
     record["weight_average"] = {"first": str(first), "second": str(second), "weight_of_second": weight,
-                                "first_step": _step(first), "second_step": _step(second),
+                                "first_step": _step(first), "second_step": record.get("step"),
                                 "first_sha256": _sha256(first), "second_sha256": _sha256(second)}
     out.with_suffix(".json").write_text(json.dumps(record, indent=2))
     return out
