@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from tadp.models.ops import sparse as sp
+from tadp.models.ops.lookup import sparse_nonzero
 from tadp.models.ops.deform_conv import DeformConv2d
 from support import KITTI_SHAPE as SHAPE
 from support import load_frame, voxel_indices
@@ -99,6 +100,36 @@ def test_dense_exports(tmp_path):
         expected = DenseView()(torch.from_numpy(features), torch.from_numpy(indices[:count])).numpy()
         np.testing.assert_array_equal(session.run(None, {"features": features, "indices": indices[:count]})[0],
                                       expected)
+
+
+class SparseNonzero(torch.nn.Module):
+    def forward(self, flags):
+        return sparse_nonzero(flags.reshape(-1), 16)
+
+
+def _flag_cases(rng) -> list[np.ndarray]:
+    """[rows, 16] uint8: none set, all set, the last entry only, sparse runs as on a bird's-eye grid, half set."""
+    sparse = np.zeros((4000, 16), np.uint8)
+    starts = rng.choice(sparse.size - 4, 300, replace=False)
+    for d in range(4):
+        sparse.reshape(-1)[starts + d] = 1
+    last = np.zeros((3, 16), np.uint8)
+    last[-1, -1] = 1
+    return [np.zeros((0, 16), np.uint8), np.zeros((7, 16), np.uint8), np.ones((5, 16), np.uint8), last, sparse,
+            (rng.random((900, 16)) < 0.5).astype(np.uint8)]
+
+
+def test_sparse_nonzero_matches_nonzero_eager_and_in_onnxruntime(tmp_path):
+    rng = np.random.default_rng(3)
+    rows = torch.export.Dim("rows", min=0, max=1 << 16)  # unbounded, the exporter overflows its own size bound
+    session = export(SparseNonzero(), (torch.from_numpy(_flag_cases(rng)[4]),), ({0: rows},),
+                     str(tmp_path / "nonzero.onnx"), ["flags"])
+    for flags in _flag_cases(rng):
+        expected = np.nonzero(flags.reshape(-1))[0]
+        eager = SparseNonzero()(torch.from_numpy(flags))
+        assert eager.dtype == torch.int32
+        np.testing.assert_array_equal(eager.numpy(), expected)
+        np.testing.assert_array_equal(session.run(None, {"flags": flags})[0], expected)
 
 
 class Deform(torch.nn.Module):

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lookup", "scatter", "arange32", "ones_uint8"]
+__all__ = ["lookup", "scatter", "arange32", "ones_uint8", "sparse_nonzero"]
 
 
 def lookup(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -37,3 +37,17 @@ def arange32(start: int, count, device) -> torch.Tensor:
 def ones_uint8(like: torch.Tensor) -> torch.Tensor:
     """One ``uint8`` 1 per element of ``like``, flat (the value an occupancy grid is marked with)."""
     return torch.ones(like.numel(), dtype=torch.uint8, device=like.device)
+
+
+def sparse_nonzero(flags: torch.Tensor, block: int = 16) -> torch.Tensor:
+    """Positions (int32, ascending) of the nonzero entries of a mostly-zero 1-D ``uint8`` vector whose length is
+    a multiple of ``block``: ``torch.nonzero(flags).squeeze(1)``, in two stages.
+
+    onnxruntime's NonZero runs one thread over every entry: 1.44 ms over a 566k-cell bird's-eye grid with 1.7 %
+    of it set (KITTI's second level). Marking the blocks that hold a set entry (ReduceMax over ``[L / block,
+    block]``), one NonZero over those marks and a second over the chosen blocks' entries take 0.49 ms there."""
+    rows = flags.view(-1, block)
+    chosen = torch.nonzero(rows.amax(dim=1)).squeeze(1).int()
+    inner = torch.nonzero(rows.index_select(0, chosen.long()).reshape(-1)).squeeze(1).int()
+    row = inner // block
+    return lookup(chosen, row) * block + (inner - row * block)

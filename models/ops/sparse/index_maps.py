@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..lookup import arange32, lookup, ones_uint8, scatter
+from ..lookup import arange32, lookup, ones_uint8, scatter, sparse_nonzero
 
 __all__ = [
     "ConvGeometry",
@@ -124,8 +124,8 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp], int32): column id (1..C) of each cell of the padded bird's-eye
-            grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
+        column_of_cell (Tensor[B * Hp * Wp (+ 1)], int32): column id (1..C) of each cell of the padded bird's-eye
+            grid (an output level's table has one spare cell more, always 0); 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
             rather than zeros plus a fill value, a second pass over the grid). Ids need not be compact: an input
             level's table names a column by one of its sites (C = N), an output level's by rank.
         row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
@@ -190,23 +190,27 @@ def site_table(tables: list[SiteTable] | None, indices: torch.Tensor, spatial_sh
     return table
 
 
-def gather_neighbors(table: SiteTable, sites: torch.Tensor, base_shift: Triple, taps: tuple) -> torch.Tensor:
-    """Rows ``[M, K]`` (int32) of the sites at ``sites[:, 1:] + base_shift + (tz, ty, tx)`` for every tap
+def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: Triple, taps: tuple) -> torch.Tensor:
+    """Rows ``[M, K]`` (int32) of the sites at ``(z, y, x) + base_shift + (tz, ty, tx)`` for every tap
     combination (z-outer, x-inner); ``N`` where absent. The table's margins must cover every offset.
+
+    ``sites``: ``[M, 4]`` (batch, z, y, x), or those four ``[M]`` columns apart (an output level has them before
+    they are stacked: multiplying the stacked ``[M, 4]`` by the stride broadcasts over an axis of 4, which
+    onnxruntime runs several times slower than four ``[M]`` products).
 
     Separable: the column lookup depends on (ty, tx) only and is one gather of ``base cell + constant``; the z
     offset is added to the column's row slot last. Built tap-major (``[taps, M]``) and transposed once at the
     end: onnxruntime broadcasts over a long inner axis about 10x faster than over a short one."""
-    tz, ty, tx = (torch.tensor(t, dtype=torch.int32, device=sites.device) for t in taps)
+    b, z, y, x = (sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3]) if isinstance(sites, torch.Tensor) else sites
+    tz, ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps)
     depth, height, width = table.padded
-    s = sites.int()
-    y0 = s[:, 2] + (base_shift[1] + table.low[1])
-    x0 = s[:, 3] + (base_shift[2] + table.low[2])
-    cell0 = (s[:, 0] * height + y0) * width + x0  # [M]
+    y0 = y + (base_shift[1] + table.low[1])
+    x0 = x + (base_shift[2] + table.low[2])
+    cell0 = (b * height + y0) * width + x0  # [M]
     yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
-    num = s.shape[0]
+    num = b.shape[0]
     columns = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
-    z0 = s[:, 1] + (base_shift[0] + table.low[0])
+    z0 = z + (base_shift[0] + table.low[0])
     slots = (columns * depth + z0[None, :])[None] + tz[:, None, None]  # [kz, ky * kx, M]
     return lookup(table.row_of_column_z, slots).reshape(len(taps[0]) * len(yx_offsets), num).t()
 
@@ -227,10 +231,10 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
 
 
 def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size: int,
-                  out_shape: list[int]) -> tuple[torch.Tensor, SiteTable]:
-    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[c, N]`` (int32), and their site
-    table with a margin of one cell on every side (what a following 3x3x3 convolution needs). Candidates are
-    combined with the site axis last, as in :func:`gather_neighbors`."""
+                  out_shape: list[int]) -> tuple[torch.Tensor, tuple, SiteTable]:
+    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[c, N]`` (int32), the same
+    four columns ``[M]`` apart, and their site table with a margin of one cell on every side (what a following
+    3x3x3 convolution needs). Candidates are combined with the site axis last, as in :func:`gather_neighbors`."""
     (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
     depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
     device = qz.device
@@ -239,8 +243,12 @@ def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size:
     cell = (batch[None, None, :] * height + qy[:, None, :] + 1) * width + qx[None, :, :] + 1  # [cy, cx, N]
     valid_yx = vy[:, None, :] & vx[None, :, :]
     cell = torch.where(valid_yx, cell, num_cells)
-    occupied = scatter(torch.zeros(num_cells + 1, dtype=torch.uint8, device=device), cell, ones_uint8(cell))
-    columns = torch.nonzero(occupied[:num_cells]).squeeze(1)  # sorted by (b, y, x)
+    # The grid is rounded up to whole blocks of sparse_nonzero, and marked with the validity itself, so the
+    # spare cell stays 0 (every write there is 0, every write to a real cell 1) and needs no slicing off.
+    block = 16
+    grid_len = -(-(num_cells + 1) // block) * block
+    occupied = scatter(torch.zeros(grid_len, dtype=torch.uint8, device=device), cell, valid_yx.to(torch.uint8))
+    columns = sparse_nonzero(occupied, block)  # sorted by (b, y, x)
     num_columns = columns.shape[0]
     column_of_cell = scatter(torch.zeros(num_cells + 1, dtype=torch.int32, device=device), columns,
                               arange32(1, num_columns, device))  # 0: the empty column
@@ -255,7 +263,7 @@ def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size:
     num_out = out_slots.shape[0]
     out_column = out_slots // depth
     z = out_slots - out_column * depth - 1
-    flat = lookup(columns.int(), out_column - 1)  # columns are >= 1 here
+    flat = lookup(columns, out_column - 1)  # columns are >= 1 here
     x = flat - (flat // width) * width - 1
     rest = flat // width
     y = rest - (rest // height) * height - 1
@@ -263,9 +271,9 @@ def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size:
     out_indices = torch.stack([b, z, y, x], dim=1)
     row_of_column_z = torch.full((num_slots,), num_out, dtype=torch.int32, device=device)
     row_of_column_z = scatter(row_of_column_z, out_slots, arange32(0, num_out, device))
-    table = SiteTable(column_of_cell[:num_cells], row_of_column_z, (1, 1, 1), (depth, height, width), batch_size,
-                      (1, 1, 1))
-    return out_indices, table
+    # The table keeps its spare last cell (always 0, the empty column): slicing it off would copy the grid.
+    table = SiteTable(column_of_cell, row_of_column_z, (1, 1, 1), (depth, height, width), batch_size, (1, 1, 1))
+    return out_indices, (b, z, y, x), table
 
 
 def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple[int, ...],
@@ -309,14 +317,14 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
                                            taps[axis], out_shape[axis])
         per_axis_key.append(quotient)
         per_axis_valid.append(valid)
-    out_indices, out_table = _output_sites(per_axis_key, per_axis_valid, idx[:, 0], batch_size, out_shape)
+    out_indices, out_axes, out_table = _output_sites(per_axis_key, per_axis_valid, idx[:, 0], batch_size, out_shape)
 
     # Input positions o * s - p + k d range over [-p, (out - 1) s - p + (k - 1) d]: pad the table to cover them.
     low = tuple(geometry.padding)
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high)
-    base = out_indices * torch.tensor([1, *geometry.stride], dtype=torch.int32, device=idx.device)
+    base = tuple(a if st == 1 else a * st for a, st in zip(out_axes, (1, *geometry.stride)))
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
                     out_table=out_table)
