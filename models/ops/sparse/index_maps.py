@@ -125,8 +125,9 @@ class SiteTable:
 
     Attributes:
         column_of_cell (Tensor[B * Hp * Wp (+ 1)], int32): column id (1..C) of each cell of the padded bird's-eye
-            grid (an output level's table has one spare cell more, always 0); 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
-            rather than zeros plus a fill value, a second pass over the grid). Ids need not be compact: an input
+            grid (an output level's table has one spare cell more, always 0); 0, an empty column, for unoccupied
+            and margin cells (so the table starts as zeros, one memset, rather than zeros plus a fill value, a
+            second pass over the grid). Ids need not be compact: an input
             level's table names a column by one of its sites (C = N), an output level's by rank.
         row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
         low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
@@ -201,7 +202,10 @@ def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: 
     Separable: the column lookup depends on (ty, tx) only and is one gather of ``base cell + constant``; the z
     offset is added to the column's row slot last. Built tap-major (``[taps, M]``) and transposed once at the
     end: onnxruntime broadcasts over a long inner axis about 10x faster than over a short one."""
-    b, z, y, x = (sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3]) if isinstance(sites, torch.Tensor) else sites
+    if isinstance(sites, torch.Tensor):
+        sites = sites.int()
+        sites = (sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3])
+    b, z, y, x = sites
     tz, ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps)
     depth, height, width = table.padded
     y0 = y + (base_shift[1] + table.low[1])
