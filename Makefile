@@ -60,8 +60,8 @@ train: $(STAMP)
 	   cp checkpoints/$(PRESET).optim.safetensors runs/$(PRESET)/last.optim.safetensors && \
 	   cp checkpoints/$(PRESET).training.json runs/$(PRESET)/last.json)
 	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --val runs/synth/val --val-frames 100 \
-	  --out runs/$(PRESET) --epochs 14 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
-	  --precision $(TRAIN_PRECISION) --gt-sampling 15 --max-minutes $(TRAIN_MINUTES) --resume
+	  --out runs/$(PRESET) --epochs 16 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
+	  --precision $(TRAIN_PRECISION) --gt-sampling 15 --object-dropout 0.5 --max-minutes $(TRAIN_MINUTES) --resume
 
 # The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
 card: $(ONNX)
