@@ -104,7 +104,7 @@ def test_dense_exports(tmp_path):
 
 class SparseNonzero(torch.nn.Module):
     def forward(self, flags):
-        return sparse_nonzero(flags.reshape(-1), 16)
+        return sparse_nonzero(flags.reshape(-1), 16)  # the flags come as [rows, 16]
 
 
 def _flag_cases(rng) -> list[np.ndarray]:

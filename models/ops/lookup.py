@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lookup", "scatter", "arange32", "ones_uint8", "sparse_nonzero"]
+__all__ = ["lookup", "scatter", "arange32", "ones_uint8", "sparse_nonzero", "NONZERO_BLOCK"]
+
+NONZERO_BLOCK = 16  # entries per block of sparse_nonzero
 
 
 def lookup(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -39,7 +41,7 @@ def ones_uint8(like: torch.Tensor) -> torch.Tensor:
     return torch.ones(like.numel(), dtype=torch.uint8, device=like.device)
 
 
-def sparse_nonzero(flags: torch.Tensor, block: int = 16) -> torch.Tensor:
+def sparse_nonzero(flags: torch.Tensor, block: int = NONZERO_BLOCK) -> torch.Tensor:
     """Positions (int32, ascending) of the nonzero entries of a mostly-zero 1-D ``uint8`` vector whose length is
     a multiple of ``block``: ``torch.nonzero(flags).squeeze(1)``, in two stages.
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..lookup import arange32, lookup, ones_uint8, scatter, sparse_nonzero
+from ..lookup import NONZERO_BLOCK, arange32, lookup, ones_uint8, scatter, sparse_nonzero
 
 __all__ = [
     "ConvGeometry",
@@ -249,10 +249,9 @@ def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size:
     cell = torch.where(valid_yx, cell, num_cells)
     # The grid is rounded up to whole blocks of sparse_nonzero, and marked with the validity itself, so the
     # spare cell stays 0 (every write there is 0, every write to a real cell 1) and needs no slicing off.
-    block = 16
-    grid_len = -(-(num_cells + 1) // block) * block
+    grid_len = -(-(num_cells + 1) // NONZERO_BLOCK) * NONZERO_BLOCK
     occupied = scatter(torch.zeros(grid_len, dtype=torch.uint8, device=device), cell, valid_yx.to(torch.uint8))
-    columns = sparse_nonzero(occupied, block)  # sorted by (b, y, x)
+    columns = sparse_nonzero(occupied)  # sorted by (b, y, x)
     num_columns = columns.shape[0]
     column_of_cell = scatter(torch.zeros(num_cells + 1, dtype=torch.int32, device=device), columns,
                               arange32(1, num_columns, device))  # 0: the empty column
