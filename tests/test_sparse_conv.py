@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from tadp.models.ops import sparse as ours
+from tadp.models.ops.sparse import index_maps
 from support import KITTI_SHAPE, load_frame, voxel_indices
 
 
@@ -93,6 +94,49 @@ def test_matches_spconv_on_clustered_sites(layer, kwargs, batch_size):
     shape = [21, 60, 50]
     indices = clustered_indices(np.random.default_rng(7), shape, 3000, batch_size)
     assert_same_sparse(*run_both(layer, kwargs, indices, shape, batch_size))
+
+
+@pytest.mark.parametrize("layer,kwargs", [entry for entry in LAYERS if entry[0] == "SparseConv3d"],
+                         ids=lambda v: str(v))
+@pytest.mark.parametrize("mask_depth", [index_maps._MASK_DEPTH, 0], ids=["z-masks", "candidates"])
+def test_output_sites_by_either_second_stage(layer, kwargs, mask_depth, monkeypatch):
+    """A regular conv picks the z of its output columns from the input columns' z bit masks (one int64 each, so
+    padded depths up to 62) or, deeper, by marking every candidate; with the limit at 0 only the second runs.
+    Both against spconv, on a grid of KITTI's depth and on one deeper than a mask holds."""
+    monkeypatch.setattr(index_maps, "_MASK_DEPTH", mask_depth)
+    for shape in ([41, 60, 50], [70, 30, 25]):
+        indices = clustered_indices(np.random.default_rng(11), shape, 2500, batch_size=2)
+        assert_same_sparse(*run_both(layer, kwargs, indices, shape, 2))
+
+
+@pytest.mark.parametrize("frame", ["000005"])
+def test_backbone_chain_matches_spconv_on_a_real_frame(kitti_dir, frame):
+    """VoxelBackBone8x's geometry (three stride-2 convs, conv_out's (3, 1, 1) one), a few channels, on a full
+    sweep: each strided conv past the first takes its candidates from the previous level's columns."""
+    spconv = spconv_module()
+
+    def chain(lib):
+        return lib.SparseSequential(
+            lib.SubMConv3d(4, 4, 3, padding=1, indice_key="subm1"),
+            lib.SparseConv3d(4, 4, 3, stride=2, padding=1, indice_key="spconv2"),
+            lib.SubMConv3d(4, 4, 3, padding=1, indice_key="subm2"),
+            lib.SparseConv3d(4, 4, 3, stride=2, padding=1, indice_key="spconv3"),
+            lib.SparseConv3d(4, 4, 3, stride=2, padding=(0, 1, 1), indice_key="spconv4"),
+            lib.SubMConv3d(4, 4, 3, padding=1, indice_key="subm4"),
+            lib.SparseConv3d(4, 4, (3, 1, 1), stride=(2, 1, 1), padding=0, indice_key="spconv_down2"),
+        )
+
+    idx = torch.from_numpy(voxel_indices(load_frame(kitti_dir, frame)))
+    assert len(idx) > 30000
+    torch.manual_seed(0)
+    mine, ref = chain(ours), chain(spconv)
+    ref.load_state_dict(mine.state_dict())
+    features = torch.randn(len(idx), 4)
+    with torch.no_grad():
+        out_mine = mine(ours.SparseConvTensor(features, idx, KITTI_SHAPE, 1))
+        out_ref = ref(spconv.SparseConvTensor(features, idx, KITTI_SHAPE, 1))
+    assert out_mine.spatial_shape == [2, 200, 176]
+    assert_same_sparse(out_mine, out_ref)
 
 
 def test_grid_border_sites():

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lookup", "scatter", "arange32", "ones_uint8", "sparse_nonzero", "NONZERO_BLOCK"]
+__all__ = ["lookup", "scatter", "arange32", "sparse_nonzero", "NONZERO_BLOCK"]
 
 NONZERO_BLOCK = 16  # entries per block of sparse_nonzero
 
@@ -34,11 +34,6 @@ def scatter(table: torch.Tensor, index: torch.Tensor, values: torch.Tensor, redu
 def arange32(start: int, count, device) -> torch.Tensor:
     """``start, start + 1, ..., start + count - 1`` as int32 (``count`` may be a traced size)."""
     return torch.arange(start, start + count, dtype=torch.int32, device=device)
-
-
-def ones_uint8(like: torch.Tensor) -> torch.Tensor:
-    """One ``uint8`` 1 per element of ``like``, flat (the value an occupancy grid is marked with)."""
-    return torch.ones(like.numel(), dtype=torch.uint8, device=like.device)
 
 
 def sparse_nonzero(flags: torch.Tensor, block: int = NONZERO_BLOCK) -> torch.Tensor:

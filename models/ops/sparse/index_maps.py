@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..lookup import NONZERO_BLOCK, arange32, lookup, ones_uint8, scatter, sparse_nonzero
+from ..lookup import NONZERO_BLOCK, arange32, lookup, scatter, sparse_nonzero
 
 __all__ = [
     "ConvGeometry",
@@ -124,13 +124,16 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp (+ 1)], int32): column id (1..C) of each cell of the padded bird's-eye
-            grid (an output level's table has one spare cell more, always 0); 0, an empty column, for unoccupied
-            and margin cells (so the table starts as zeros, one memset, rather than zeros plus a fill value, a
-            second pass over the grid). Ids need not be compact: an input
+        column_of_cell (Tensor[B * Hp * Wp], int32): column id (1..C) of each cell of the padded bird's-eye
+            grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
+            rather than zeros plus a fill value, a second pass over the grid). Ids need not be compact: an input
             level's table names a column by one of its sites (C = N), an output level's by rank.
         row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
         low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
+        column_axes (tuple | None): ``(b, y, x)`` of column ids 1..C, three ``[C]`` int32 tensors in unpadded
+            coordinates, where the table's builder had them (an output level's): a strided conv leaving the level
+            then selects its output columns from these C columns instead of all sites (2.2-2.4 sites per column
+            at KITTI's second and third levels).
     """
 
     column_of_cell: torch.Tensor
@@ -139,6 +142,7 @@ class SiteTable:
     padded: Triple
     batch_size: int
     high: Triple = (0, 0, 0)
+    column_axes: tuple | None = None
 
     def covers(self, low: Triple, high: Triple) -> bool:
         return all(a >= b for a, b in zip(self.low + self.high, low + high))
@@ -234,49 +238,145 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
 
-def _output_sites(per_axis_key, per_axis_valid, batch: torch.Tensor, batch_size: int,
-                  out_shape: list[int]) -> tuple[torch.Tensor, tuple, SiteTable]:
-    """Output sites ``[M, 4]`` (sorted by b, y, x, z) from per-axis candidates ``[c, N]`` (int32), the same
-    four columns ``[M]`` apart, and their site table with a margin of one cell on every side (what a following
-    3x3x3 convolution needs). Candidates are combined with the site axis last, as in :func:`gather_neighbors`."""
-    (qz, qy, qx), (vz, vy, vx) = per_axis_key, per_axis_valid
-    depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
-    device = qz.device
-    # Stage 1: candidate columns (b, y, x), in padded coordinates; invalid pairs land in one spare cell.
+# A column's z occupancy fits one int64 as a bit mask when its padded depth stays under the sign bit, which the
+# masks' shifts (divisions by powers of two) need: KITTI's 41 layers and the other common grids (40-41) do.
+_MASK_DEPTH = 62
+_POWERS_OF_TWO = [1 << i for i in range(_MASK_DEPTH)]
+
+
+def _output_columns(qy, qx, vy, vx, batch: torch.Tensor, batch_size: int,
+                    out_shape: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stage 1 of the output sites: the occupied bird's-eye columns of the output, padded by one cell.
+
+    From per-axis candidates ``[c, N]`` (int32) of the input's sites or columns (``batch [N]`` their batch
+    indices), returns the flat padded cells of the
+    occupied columns (int32, sorted by b, y, x) and the output's column table (``column_of_cell``: id 1..C by
+    rank). Every candidate, valid or not, lies inside the padded grid (see :func:`_axis_candidates`), so the grid
+    is marked by a scatter-max of the validity itself: an invalid candidate writes 0 and cannot erase a valid
+    one. (Redirecting invalid ones to a spare cell took a Where per stage, 0.4-1.8 ms each in onnxruntime on
+    KITTI's full sweeps, and a slice to drop that cell.)"""
+    _, height, width = (n + 2 for n in out_shape)
     num_cells = batch_size * height * width
     cell = (batch[None, None, :] * height + qy[:, None, :] + 1) * width + qx[None, :, :] + 1  # [cy, cx, N]
     valid_yx = vy[:, None, :] & vx[None, :, :]
-    cell = torch.where(valid_yx, cell, num_cells)
-    # The grid is rounded up to whole blocks of sparse_nonzero, and marked with the validity itself, so the
-    # spare cell stays 0 (every write there is 0, every write to a real cell 1) and needs no slicing off.
-    grid_len = -(-(num_cells + 1) // NONZERO_BLOCK) * NONZERO_BLOCK
-    occupied = scatter(torch.zeros(grid_len, dtype=torch.uint8, device=device), cell, valid_yx.to(torch.uint8))
-    columns = sparse_nonzero(occupied)  # sorted by (b, y, x)
-    num_columns = columns.shape[0]
-    column_of_cell = scatter(torch.zeros(num_cells + 1, dtype=torch.int32, device=device), columns,
-                              arange32(1, num_columns, device))  # 0: the empty column
-    # Stage 2: candidate (column, z) slots of the valid triples; invalid ones in one spare slot.
-    column = lookup(column_of_cell, cell)  # [cy, cx, N]
-    num_slots = (num_columns + 1) * depth
+    grid_len = -(-num_cells // NONZERO_BLOCK) * NONZERO_BLOCK  # whole blocks for sparse_nonzero
+    occupied = scatter(torch.zeros(grid_len, dtype=torch.uint8, device=batch.device), cell,
+                       valid_yx.to(torch.uint8), reduce="amax")
+    columns = sparse_nonzero(occupied)
+    column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=batch.device), columns,
+                             arange32(1, columns.shape[0], batch.device))  # 0: the empty column
+    return columns, column_of_cell
+
+
+def _column_z_masks(table: SiteTable, indices: torch.Tensor) -> torch.Tensor:
+    """Per column id of ``table``, the padded z slots of its sites as bits of an int64 (``[C + 1]``).
+
+    Sites are unique, so each (column, z) bit is added once and the scatter-add is a bitwise or."""
+    depth, height, width = table.padded
+    b, z, y, x = indices[:, 0], indices[:, 1], indices[:, 2], indices[:, 3]
+    column = lookup(table.column_of_cell, (b * height + y + table.low[1]) * width + x + table.low[2])
+    powers = torch.tensor(_POWERS_OF_TWO, dtype=torch.int64, device=indices.device)
+    bits = lookup(powers, z + table.low[0])
+    masks = torch.zeros(table.row_of_column_z.shape[0] // depth, dtype=torch.int64, device=indices.device)
+    return scatter(masks, column, bits, reduce="sum")
+
+
+def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axes: tuple, geometry: ConvGeometry,
+                             out_depth: int) -> torch.Tensor:
+    """Stage 2 of the output sites by the input columns' z masks: which z of each output column has an input in
+    its window. Returns the flat positions ``column_rank * out_depth + z`` (int32, ascending) of the output sites.
+
+    Per output column, the masks of the input columns under its (ky, kx) taps are or-ed; output z reads the
+    bits ``z * s - p + kz * d``, one shift and one and per z. That is ``ky * kx`` lookups per output column and
+    one write per input site, where marking every (column, z) candidate of every input site in a grid was 8
+    writes per site for a 3x3x3 stride-2 kernel (ScatterElements runs them on one thread: 4.7 ms for the
+    603k candidates of KITTI's second level on a full sweep)."""
+    b, y, x = column_axes
+    depth, height, width = table.padded
+    _, sy, sx = geometry.stride
+    pz, py, px = geometry.padding
+    tz, ty, tx = _taps(geometry)
+    masks = _column_z_masks(table, indices)
+    cell0 = (b * height + y * sy + (table.low[1] - py)) * width + x * sx + (table.low[2] - px)  # [C_out]
+    yx_offsets = torch.tensor([dy * width + dx for dy in ty for dx in tx], dtype=torch.int32, device=b.device)
+    under = lookup(masks, lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :]))  # [ky * kx, C_out]
+    mask = under[0]
+    for k in range(1, under.shape[0]):
+        mask = mask | under[k]
+    # Bit j of ``reach`` is set when a z tap of an output reading from slot j finds a site; the output z reads
+    # slot z * s - p + low. Shifts are divisions by powers of two (mask >= 0), over [C_out] only: a division
+    # broadcast over [C_out, D_out] took 2.5 ms at KITTI's second level, the and below a fraction of it.
+    reach = mask
+    for t in tz[1:]:
+        reach = reach | (mask // (1 << t))
+    bits = [1 << (z * geometry.stride[0] - pz + table.low[0]) for z in range(out_depth)]
+    hit = reach[:, None] & torch.tensor(bits, dtype=torch.int64, device=b.device)[None, :]  # [C_out, D_out]
+    return torch.nonzero(hit.reshape(-1)).squeeze(1).int()
+
+
+def _slots_from_candidates(qz, vz, vy, vx, cell_yx: torch.Tensor, column_of_cell: torch.Tensor, num_columns,
+                           out_depth: int) -> torch.Tensor:
+    """Stage 2 for grids too deep for :func:`_slots_from_column_masks`: every (column, z) candidate of every
+    input site marked in a ``[C, D_out + 2]`` grid (padded by one z cell), in the same positions
+    ``column_rank * out_depth + z`` (int32, ascending)."""
+    depth = out_depth + 2
+    column = lookup(column_of_cell, cell_yx)  # [cy, cx, N]; an invalid candidate's column may be any, writes 0
     slot = (column * depth)[None] + (qz + 1)[:, None, None, :]  # [cz, cy, cx, N]
-    valid = vz[:, None, None, :] & valid_yx[None]
-    slot = torch.where(valid, slot, num_slots)
-    taken = scatter(torch.zeros(num_slots + 1, dtype=torch.uint8, device=device), slot, ones_uint8(slot))
-    out_slots = torch.nonzero(taken[:num_slots]).squeeze(1).int()  # sorted by (column, z)
-    num_out = out_slots.shape[0]
-    out_column = out_slots // depth
-    z = out_slots - out_column * depth - 1
-    flat = lookup(columns, out_column - 1)  # columns are >= 1 here
-    x = flat - (flat // width) * width - 1
-    rest = flat // width
-    y = rest - (rest // height) * height - 1
-    b = rest // height
+    valid = vz[:, None, None, :] & (vy[:, None, :] & vx[None, :, :])[None]
+    taken = scatter(torch.zeros((num_columns + 1) * depth, dtype=torch.uint8, device=qz.device), slot,
+                    valid.to(torch.uint8), reduce="amax")
+    slots = torch.nonzero(taken).squeeze(1).int()  # (column id, padded z), column ids from 1
+    column_id = slots // depth
+    return (column_id - 1) * out_depth + (slots - column_id * depth - 1)
+
+
+def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], table: SiteTable,
+                  geometry: ConvGeometry) -> tuple[torch.Tensor, tuple, SiteTable]:
+    """Output sites ``[M, 4]`` (sorted by b, y, x, z) of a regular convolution of the input sites ``idx [N, 4]``
+    (int32) with site table ``table``, the same four columns ``[M]`` apart, and their site table with a margin
+    of one cell on every side (what a following 3x3x3 convolution needs).
+
+    Stage 1 selects the output's bird's-eye columns from the per-axis candidates (:func:`_axis_candidates`) of
+    the input's columns (or of its sites, where the table does not list its columns); stage 2 the z of each
+    output column, from the input columns' z masks or, for grids too deep for them, from every site's
+    candidates."""
+    out_depth = out_shape[0]
+    depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
+    device = idx.device
+    taps = _taps(geometry)
+
+    def candidates(coord, axis):
+        return _axis_candidates(coord, geometry.stride[axis], geometry.padding[axis], taps[axis], out_shape[axis])
+
+    by_masks = table.padded[0] <= _MASK_DEPTH
+    if by_masks and table.column_axes is not None:
+        in_b, in_y, in_x = table.column_axes
+    else:
+        in_b, in_y, in_x = idx[:, 0], idx[:, 2], idx[:, 3]
+    (qy, vy), (qx, vx) = candidates(in_y, 1), candidates(in_x, 2)
+    columns, column_of_cell = _output_columns(qy, qx, vy, vx, in_b, batch_size, out_shape)
+    num_columns = columns.shape[0]
+    rest = columns // width
+    column_x = columns - rest * width - 1
+    column_b = rest // height
+    column_y = rest - column_b * height - 1
+    if by_masks:
+        flat = _slots_from_column_masks(table, idx, (column_b, column_y, column_x), geometry, out_depth)
+    else:
+        qz, vz = candidates(idx[:, 1], 0)
+        cell_yx = (in_b[None, None, :] * height + qy[:, None, :] + 1) * width + qx[None, :, :] + 1
+        flat = _slots_from_candidates(qz, vz, vy, vx, cell_yx, column_of_cell, num_columns, out_depth)
+    num_out = flat.shape[0]
+    rank = flat // out_depth
+    z = flat - rank * out_depth
+    b, y, x = (lookup(axis, rank) for axis in (column_b, column_y, column_x))
     out_indices = torch.stack([b, z, y, x], dim=1)
-    row_of_column_z = torch.full((num_slots,), num_out, dtype=torch.int32, device=device)
+    out_slots = (rank + 1) * depth + z + 1  # column ids start at 1; z padded by one
+    row_of_column_z = torch.full(((num_columns + 1) * depth,), num_out, dtype=torch.int32, device=device)
     row_of_column_z = scatter(row_of_column_z, out_slots, arange32(0, num_out, device))
-    # The table keeps its spare last cell (always 0, the empty column): slicing it off would copy the grid.
-    table = SiteTable(column_of_cell, row_of_column_z, (1, 1, 1), (depth, height, width), batch_size, (1, 1, 1))
-    return out_indices, (b, z, y, x), table
+    out_table = SiteTable(column_of_cell, row_of_column_z, (1, 1, 1), (depth, height, width), batch_size, (1, 1, 1),
+                          (column_b, column_y, column_x))
+    return out_indices, (b, z, y, x), out_table
 
 
 def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple[int, ...],
@@ -300,7 +400,8 @@ def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple
         for t in taps:
             is_tap = is_tap | (tap == t)
     valid = is_tap & (quotient >= 0) & (quotient < out_size)
-    return quotient.clamp(min=0), valid
+    # Clamped into [0, out_size], so that invalid candidates too stay inside the grid padded by one cell.
+    return quotient.clamp(0, out_size), valid
 
 
 def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
@@ -308,25 +409,18 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     """Map of a regular (strided, padded) sparse convolution.
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
-    are every ``o`` with at least one active input in its window, exactly spconv's set. Candidates are
-    computed per axis (``[c, N]`` each) and combined only in the two selection stages of :func:`_output_sites`.
+    are every ``o`` with at least one active input in its window, exactly spconv's set, found in the two
+    selection stages of :func:`_output_sites`.
     """
     idx = indices.int()
     out_shape = geometry.output_shape(spatial_shape)
     taps = _taps(geometry)
-    per_axis_key, per_axis_valid = [], []
-    for axis in range(3):
-        quotient, valid = _axis_candidates(idx[:, axis + 1], geometry.stride[axis], geometry.padding[axis],
-                                           taps[axis], out_shape[axis])
-        per_axis_key.append(quotient)
-        per_axis_valid.append(valid)
-    out_indices, out_axes, out_table = _output_sites(per_axis_key, per_axis_valid, idx[:, 0], batch_size, out_shape)
-
     # Input positions o * s - p + k d range over [-p, (out - 1) s - p + (k - 1) d]: pad the table to cover them.
     low = tuple(geometry.padding)
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high)
+    out_indices, out_axes, out_table = _output_sites(idx, batch_size, out_shape, table, geometry)
     base = tuple(a if st == 1 else a * st for a, st in zip(out_axes, (1, *geometry.stride)))
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
