@@ -100,11 +100,12 @@ def test_matches_spconv_on_clustered_sites(layer, kwargs, batch_size):
                          ids=lambda v: str(v))
 @pytest.mark.parametrize("mask_depth", [index_maps._MASK_DEPTH, 0], ids=["z-masks", "candidates"])
 def test_output_sites_by_either_second_stage(layer, kwargs, mask_depth, monkeypatch):
-    """A regular conv picks the z of its output columns from the input columns' z bit masks (one int64 each, so
-    padded depths up to 62) or, deeper, by marking every candidate; with the limit at 0 only the second runs.
-    Both against spconv, on a grid of KITTI's depth and on one deeper than a mask holds."""
+    """A regular conv picks the z of its output columns from the input columns' z bit masks (one int32 each, so
+    padded depths up to 31) or, deeper, by marking every candidate; with the limit at 0 only the second runs.
+    Both against spconv, on a grid of KITTI's second-level depth and on KITTI's input depth, deeper than a mask
+    holds."""
     monkeypatch.setattr(index_maps, "_MASK_DEPTH", mask_depth)
-    for shape in ([41, 60, 50], [70, 30, 25]):
+    for shape in ([21, 60, 50], [41, 30, 25]):
         indices = clustered_indices(np.random.default_rng(11), shape, 2500, batch_size=2)
         assert_same_sparse(*run_both(layer, kwargs, indices, shape, 2))
 

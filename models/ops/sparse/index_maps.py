@@ -238,9 +238,10 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
 
-# A column's z occupancy fits one int64 as a bit mask when its padded depth stays under the sign bit, which the
-# masks' shifts (divisions by powers of two) need: KITTI's 41 layers and the other common grids (40-41) do.
-_MASK_DEPTH = 62
+# A column's z occupancy is one int32 bit mask when its padded depth stays under the sign bit, which the masks'
+# shifts (divisions by powers of two) need: KITTI's levels past the first (23, 13, 7 and 4 padded cells) fit, its
+# first (43) does not. Not int64: OpenVINO's CPU plugin runs int64 arithmetic in 32 bits.
+_MASK_DEPTH = 31
 _POWERS_OF_TWO = [1 << i for i in range(_MASK_DEPTH)]
 
 
@@ -269,15 +270,15 @@ def _output_columns(qy, qx, vy, vx, batch: torch.Tensor, batch_size: int,
 
 
 def _column_z_masks(table: SiteTable, indices: torch.Tensor) -> torch.Tensor:
-    """Per column id of ``table``, the padded z slots of its sites as bits of an int64 (``[C + 1]``).
+    """Per column id of ``table``, the padded z slots of its sites as bits of an int32 (``[C + 1]``).
 
     Sites are unique, so each (column, z) bit is added once and the scatter-add is a bitwise or."""
     depth, height, width = table.padded
     b, z, y, x = indices[:, 0], indices[:, 1], indices[:, 2], indices[:, 3]
     column = lookup(table.column_of_cell, (b * height + y + table.low[1]) * width + x + table.low[2])
-    powers = torch.tensor(_POWERS_OF_TWO, dtype=torch.int64, device=indices.device)
+    powers = torch.tensor(_POWERS_OF_TWO, dtype=torch.int32, device=indices.device)
     bits = lookup(powers, z + table.low[0])
-    masks = torch.zeros(table.row_of_column_z.shape[0] // depth, dtype=torch.int64, device=indices.device)
+    masks = torch.zeros(table.row_of_column_z.shape[0] // depth, dtype=torch.int32, device=indices.device)
     return scatter(masks, column, bits, reduce="sum")
 
 
@@ -310,7 +311,7 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     for t in tz[1:]:
         reach = reach | (mask // (1 << t))
     bits = [1 << (z * geometry.stride[0] - pz + table.low[0]) for z in range(out_depth)]
-    hit = reach[:, None] & torch.tensor(bits, dtype=torch.int64, device=b.device)[None, :]  # [C_out, D_out]
+    hit = reach[:, None] & torch.tensor(bits, dtype=torch.int32, device=b.device)[None, :]  # [C_out, D_out]
     return torch.nonzero(hit.reshape(-1)).squeeze(1).int()
 
 
