@@ -239,7 +239,7 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
 
 
 # A column's z occupancy is one int32 bit mask when its padded depth stays under the sign bit, which the masks'
-# shifts (divisions by powers of two) need: KITTI's levels past the first (23, 13, 7 and 4 padded cells) fit, its
+# shifts (divisions by powers of two) need: KITTI's levels past the first (23, 13 and 7 padded cells) fit, its
 # first (43) does not. Not int64: OpenVINO's CPU plugin runs int64 arithmetic in 32 bits.
 _MASK_DEPTH = 31
 _POWERS_OF_TWO = [1 << i for i in range(_MASK_DEPTH)]
@@ -305,8 +305,8 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     for k in range(1, under.shape[0]):
         mask = mask | under[k]
     # Bit j of ``reach`` is set when a z tap of an output reading from slot j finds a site; the output z reads
-    # slot z * s - p + low. Shifts are divisions by powers of two (mask >= 0), over [C_out] only: a division
-    # broadcast over [C_out, D_out] took 2.5 ms at KITTI's second level, the and below a fraction of it.
+    # slot z * s - p + low. Shifts are divisions by powers of two (mask >= 0), over [C_out] only: an int64
+    # division broadcast over [C_out, D_out] took 2.5 ms at KITTI's second level, the and below a fraction of it.
     reach = mask
     for t in tz[1:]:
         reach = reach | (mask // (1 << t))
@@ -350,6 +350,7 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
         return _axis_candidates(coord, geometry.stride[axis], geometry.padding[axis], taps[axis], out_shape[axis])
 
     by_masks = table.padded[0] <= _MASK_DEPTH
+    # The candidate marking of stage 2 reuses stage 1's per-site candidates, so it takes stage 1 from the sites.
     if by_masks and table.column_axes is not None:
         in_b, in_y, in_x = table.column_axes
     else:
