@@ -13,6 +13,7 @@ import torch
 from tadp.models.ops import sparse as sp
 from tadp.models.ops.lookup import sparse_nonzero
 from tadp.models.ops.deform_conv import DeformConv2d
+from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available
 from support import KITTI_SHAPE as SHAPE
 from support import load_frame, voxel_indices
 
@@ -56,7 +57,7 @@ def sparse_session(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("onnx") / "sparse_chain.onnx")
     session = export(module, (torch.randn(len(indices), 4), indices), ({0: n}, {0: n}), path,
                      ["features", "indices"])
-    return module, session
+    return module, session, path
 
 
 def check_sparse(module, session, indices: np.ndarray):
@@ -73,13 +74,36 @@ def check_sparse(module, session, indices: np.ndarray):
 
 @pytest.mark.parametrize("frame", ["000008", "000001"])
 def test_sparse_maps_and_gemm_on_real_frames(sparse_session, kitti_dir, frame):
-    check_sparse(*sparse_session, voxel_indices(load_frame(kitti_dir, frame)))
+    check_sparse(*sparse_session[:2], voxel_indices(load_frame(kitti_dir, frame)))
+
+
+@pytest.mark.skipif(not openvino_available(), reason="OpenVINO is not installed (pip install 'tadp[openvino]'; "
+                                                    "CI installs it)")
+def test_sparse_maps_are_the_same_in_openvino(sparse_session, kitti_dir):
+    """The same file on OpenVINO's CPU plugin, as the OpenVINO runtime compiles it (lookups as Gather), on a full
+    sweep: the strided conv's output sites identical, the features as close as onnxruntime's. OpenVINO divides
+    int32 in float32 and ran int64 arithmetic in 32 bits; z masks built on either lost output sites here."""
+    import openvino as ov
+
+    _, session, path = sparse_session
+    indices = voxel_indices(load_frame(kitti_dir, "000001"))
+    assert len(indices) > 30000
+    features = np.random.default_rng(1).standard_normal((len(indices), 4)).astype(np.float32)
+    expected = session.run(None, {"features": features, "indices": indices})
+    model = ov.Core().read_model(path)
+    assert lookups_as_gather(model) > 0
+    compiled = ov.Core().compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "f32"})
+    result = compiled({"features": features, "indices": indices})
+    got = [result[output] for output in compiled.outputs]
+    np.testing.assert_array_equal(got[2], expected[2])
+    for g, e in zip(got[:2] + got[3:], expected[:2] + expected[3:]):
+        assert g.shape == e.shape and np.abs(g - e).max() <= 1e-4
 
 
 @pytest.mark.parametrize("count", [0, 1, 2])
 def test_sparse_on_tiny_inputs(sparse_session, count):
     indices = np.array([[0, 0, 0, 0], [0, 40, 1599, 1407]][:count], dtype=np.int32).reshape(-1, 4)
-    check_sparse(*sparse_session, indices)
+    check_sparse(*sparse_session[:2], indices)
 
 
 class DenseView(torch.nn.Module):

@@ -98,13 +98,13 @@ def test_matches_spconv_on_clustered_sites(layer, kwargs, batch_size):
 
 @pytest.mark.parametrize("layer,kwargs", [entry for entry in LAYERS if entry[0] == "SparseConv3d"],
                          ids=lambda v: str(v))
-@pytest.mark.parametrize("mask_depth", [index_maps._MASK_DEPTH, 0], ids=["z-masks", "candidates"])
-def test_output_sites_by_either_second_stage(layer, kwargs, mask_depth, monkeypatch):
-    """A regular conv picks the z of its output columns from the input columns' z bit masks (one int32 each, so
-    padded depths up to 31) or, deeper, by marking every candidate; with the limit at 0 only the second runs.
-    Both against spconv, on a grid of KITTI's second-level depth and on KITTI's input depth, deeper than a mask
-    holds."""
-    monkeypatch.setattr(index_maps, "_MASK_DEPTH", mask_depth)
+@pytest.mark.parametrize("mask_bits", [index_maps._MASK_BITS, 7, 2], ids=lambda b: f"{b}-bit-words")
+def test_output_sites_from_multi_word_z_masks(layer, kwargs, mask_bits, monkeypatch):
+    """A regular conv picks the z of its output columns from the input columns' z occupancy, ``_MASK_BITS`` slots
+    to an int32 word. On a grid of KITTI's second-level depth (23 padded slots: one 31-bit word) and on KITTI's
+    input depth (43: two words), and with narrower words (4 to 22 of them), so that an output's window of z taps
+    straddles words or skips a whole one (2-bit words, dilated taps 0, 2, 4). Against spconv."""
+    monkeypatch.setattr(index_maps, "_MASK_BITS", mask_bits)
     for shape in ([21, 60, 50], [41, 30, 25]):
         indices = clustered_indices(np.random.default_rng(11), shape, 2500, batch_size=2)
         assert_same_sparse(*run_both(layer, kwargs, indices, shape, 2))

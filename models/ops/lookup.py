@@ -18,6 +18,8 @@ NONZERO_BLOCK = 16  # entries per block of sparse_nonzero
 
 def lookup(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """``table[index]`` for a 1-D ``table``; the result has the shape of ``index``."""
+    if index.dim() == 1:  # no Reshape pair in the graph: onnxruntime spends ~8 us on each, even when it is a no-op
+        return table.gather(0, index.long())
     return table.gather(0, index.reshape(-1).long()).reshape(index.shape)
 
 
@@ -25,7 +27,9 @@ def scatter(table: torch.Tensor, index: torch.Tensor, values: torch.Tensor, redu
     """``table`` with ``table[index] = values`` (1-D; ``index`` and ``values`` of one shape). Without ``reduce``,
     indices must be unique except where they all write one value or land in a spare entry that is dropped (ONNX
     leaves the winner undefined); ``reduce="amin"`` keeps the smallest."""
-    index, values = index.reshape(-1).long(), values.reshape(-1)
+    if index.dim() != 1 or values.dim() != 1:
+        index, values = index.reshape(-1), values.reshape(-1)
+    index = index.long()
     if reduce is None:
         return table.scatter(0, index, values)
     return table.scatter_reduce(0, index, values, reduce=reduce)

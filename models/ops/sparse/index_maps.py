@@ -14,8 +14,9 @@ Two constructions carry everything:
   so a neighbour lookup is ``base + constant offset`` with no bounds checks, and the column gather is done once
   per (dy, dx), not per tap.
 * **output sites** of a strided or padded convolution are found in two NonZero stages: candidate bird's-eye
-  columns in a ``uint8`` grid over the output's (padded) B x H x W cells, then candidate (column, z) slots in a
-  ``[columns + 1, D]`` grid. They come out unique and sorted by (b, y, x, z), and the two stages are already
+  columns in a ``uint8`` grid over the output's (padded) B x H x W cells, then the z of each such column, read
+  from the bit masks of z occupancy of the input columns under it. They come out unique and sorted by
+  (b, y, x, z), and the two stages are already
   the output level's site table, so the next level's convolutions build none. (A single occupancy grid over
   B x D x H x W would be 12M cells at KITTI's second level.)
 
@@ -204,23 +205,26 @@ def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: 
     onnxruntime runs several times slower than four ``[M]`` products).
 
     Separable: the column lookup depends on (ty, tx) only and is one gather of ``base cell + constant``; the z
-    offset is added to the column's row slot last. Built tap-major (``[taps, M]``) and transposed once at the
-    end: onnxruntime broadcasts over a long inner axis about 10x faster than over a short one."""
+    offset is added to the column's row slot last. The column lookup is tap-major (``[ky * kx, M]``: onnxruntime
+    broadcasts over a long inner axis about 10x faster than over a short one) and transposed; the row lookup is
+    site-major, its z taps concatenated from scalar adds. Transposing the ``[K, M]`` rows instead, as before,
+    moved 3x more and read the row table in ``K`` sweeps over all sites rather than ``K`` nearby slots per site:
+    in a graph of the paper preset's maps alone, 58.8 ms on the full sweep 000005 against 52.4."""
     if isinstance(sites, torch.Tensor):
         sites = sites.int()
         sites = (sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3])
     b, z, y, x = sites
-    tz, ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps)
+    ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps[1:])
     depth, height, width = table.padded
     y0 = y + (base_shift[1] + table.low[1])
     x0 = x + (base_shift[2] + table.low[2])
     cell0 = (b * height + y0) * width + x0  # [M]
     yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
-    num = b.shape[0]
     columns = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
     z0 = z + (base_shift[0] + table.low[0])
-    slots = (columns * depth + z0[None, :])[None] + tz[:, None, None]  # [kz, ky * kx, M]
-    return lookup(table.row_of_column_z, slots).reshape(len(taps[0]) * len(yx_offsets), num).t()
+    base = (columns * depth + z0[None, :]).t()  # [M, ky * kx]
+    slots = torch.cat([base + t if t else base for t in taps[0]], dim=1) if len(taps[0]) > 1 else base  # [M, K]
+    return lookup(table.row_of_column_z, slots)
 
 
 def _taps(geometry: ConvGeometry) -> tuple:
@@ -238,11 +242,10 @@ def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
 
-# A column's z occupancy is one int32 bit mask when its padded depth stays under the sign bit, which the masks'
-# shifts (divisions by powers of two) need: KITTI's levels past the first (23, 13 and 7 padded cells) fit, its
-# first (43) does not. Not int64: OpenVINO's CPU plugin runs int64 arithmetic in 32 bits.
-_MASK_DEPTH = 31
-_POWERS_OF_TWO = [1 << i for i in range(_MASK_DEPTH)]
+# A column's z occupancy is a row of int32 bit masks, 31 z slots to a word (the sign bit left clear, so that every
+# bit window is a non-negative int32 constant): KITTI's first level (43 padded cells) takes two words, the later
+# ones (23, 13 and 7) one. Not int64 words: OpenVINO's CPU plugin runs int64 arithmetic in 32 bits.
+_MASK_BITS = 31
 
 
 def _output_columns(qy, qx, vy, vx, batch: torch.Tensor, batch_size: int,
@@ -269,16 +272,22 @@ def _output_columns(qy, qx, vy, vx, batch: torch.Tensor, batch_size: int,
     return columns, column_of_cell
 
 
-def _column_z_masks(table: SiteTable, indices: torch.Tensor) -> torch.Tensor:
-    """Per column id of ``table``, the padded z slots of its sites as bits of an int32 (``[C + 1]``).
+def _column_z_masks(table: SiteTable, indices: torch.Tensor, words: int) -> torch.Tensor:
+    """Per column id of ``table``, the padded z slots of its sites as bits of ``words`` int32 words
+    (``[(C + 1) * words]``, a column's words together; slot ``j`` is bit ``j % _MASK_BITS`` of word
+    ``j // _MASK_BITS``).
 
     Sites are unique, so each (column, z) bit is added once and the scatter-add is a bitwise or."""
     depth, height, width = table.padded
     b, z, y, x = indices[:, 0], indices[:, 1], indices[:, 2], indices[:, 3]
     column = lookup(table.column_of_cell, (b * height + y + table.low[1]) * width + x + table.low[2])
-    powers = torch.tensor(_POWERS_OF_TWO, dtype=torch.int32, device=indices.device)
-    bits = lookup(powers, z + table.low[0])
-    masks = torch.zeros(table.row_of_column_z.shape[0] // depth, dtype=torch.int32, device=indices.device)
+    slot = z + table.low[0]
+    device = indices.device
+    bits = lookup(torch.tensor([1 << (j % _MASK_BITS) for j in range(depth)], dtype=torch.int32, device=device), slot)
+    if words > 1:
+        word = lookup(torch.tensor([j // _MASK_BITS for j in range(depth)], dtype=torch.int32, device=device), slot)
+        column = column * words + word
+    masks = torch.zeros(table.row_of_column_z.shape[0] // depth * words, dtype=torch.int32, device=device)
     return scatter(masks, column, bits, reduce="sum")
 
 
@@ -288,47 +297,40 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     its window. Returns the flat positions ``column_rank * out_depth + z`` (int32, ascending) of the output sites.
 
     Per output column, the masks of the input columns under its (ky, kx) taps are or-ed; output z reads the
-    bits ``z * s - p + kz * d``, one shift and one and per z. That is ``ky * kx`` lookups per output column and
-    one write per input site, where marking every (column, z) candidate of every input site in a grid was 8
-    writes per site for a 3x3x3 stride-2 kernel (ScatterElements runs them on one thread: 4.7 ms for the
-    603k candidates of KITTI's second level on a full sweep)."""
+    bits ``z * s - p + kz * d``, one and with a constant window per output z and word. That is ``ky * kx``
+    lookups per output column and word, and one write per input site, where marking every
+    (column, z) candidate of every input site in a grid was 8 writes per site for a 3x3x3 stride-2 kernel
+    (ScatterElements runs them on one thread: 4.7 ms for the 603k candidates of KITTI's second level on a full
+    sweep, 2.6 ms for the 303k of its first)."""
     b, y, x = column_axes
     depth, height, width = table.padded
     _, sy, sx = geometry.stride
     pz, py, px = geometry.padding
     tz, ty, tx = _taps(geometry)
-    masks = _column_z_masks(table, indices)
+    words = -(-depth // _MASK_BITS)
+    device = b.device
+    masks = _column_z_masks(table, indices, words)
     cell0 = (b * height + y * sy + (table.low[1] - py)) * width + x * sx + (table.low[2] - px)  # [C_out]
-    yx_offsets = torch.tensor([dy * width + dx for dy in ty for dx in tx], dtype=torch.int32, device=b.device)
-    under = lookup(masks, lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :]))  # [ky * kx, C_out]
+    yx_offsets = torch.tensor([dy * width + dx for dy in ty for dx in tx], dtype=torch.int32, device=device)
+    column = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, C_out]
+    if words > 1:
+        column = (column * words)[:, None, :] + arange32(0, words, device)[None, :, None]  # [ky * kx, words, C_out]
+    under = lookup(masks, column)
     mask = under[0]
     for k in range(1, under.shape[0]):
-        mask = mask | under[k]
-    # Bit j of ``reach`` is set when a z tap of an output reading from slot j finds a site; the output z reads
-    # slot z * s - p + low. Shifts are divisions by powers of two (mask >= 0), over [C_out] only: an int64
-    # division broadcast over [C_out, D_out] took 2.5 ms at KITTI's second level, the and below a fraction of it.
-    reach = mask
-    for t in tz[1:]:
-        reach = reach | (mask // (1 << t))
-    bits = [1 << (z * geometry.stride[0] - pz + table.low[0]) for z in range(out_depth)]
-    hit = reach[:, None] & torch.tensor(bits, dtype=torch.int32, device=b.device)[None, :]  # [C_out, D_out]
+        mask = mask | under[k]  # [C_out] or [words, C_out]
+    # Output z reads the slots z * s - p + low + t (t the z taps): a window of bits per output z, in one word or
+    # straddling two, and-ed with the or-ed masks. No shifts: OpenVINO's CPU plugin divides int32 in float32,
+    # which rounds masks above 2**24 (the first level's words use 31 bits), and the and is needed anyway.
+    first = [z * geometry.stride[0] - pz + table.low[0] for z in range(out_depth)]
+    hit = None
+    for w in range(words):
+        window = [sum(1 << ((j + t) % _MASK_BITS) for t in tz if (j + t) // _MASK_BITS == w) for j in first]
+        if any(window):
+            word = mask[w] if words > 1 else mask
+            part = word[:, None] & torch.tensor(window, dtype=torch.int32, device=device)[None, :]  # [C_out, D_out]
+            hit = part if hit is None else hit | part
     return torch.nonzero(hit.reshape(-1)).squeeze(1).int()
-
-
-def _slots_from_candidates(qz, vz, vy, vx, cell_yx: torch.Tensor, column_of_cell: torch.Tensor, num_columns,
-                           out_depth: int) -> torch.Tensor:
-    """Stage 2 for grids too deep for :func:`_slots_from_column_masks`: every (column, z) candidate of every
-    input site marked in a ``[C, D_out + 2]`` grid (padded by one z cell), in the same positions
-    ``column_rank * out_depth + z`` (int32, ascending)."""
-    depth = out_depth + 2
-    column = lookup(column_of_cell, cell_yx)  # [cy, cx, N]; an invalid candidate's column may be any, writes 0
-    slot = (column * depth)[None] + (qz + 1)[:, None, None, :]  # [cz, cy, cx, N]
-    valid = vz[:, None, None, :] & (vy[:, None, :] & vx[None, :, :])[None]
-    taken = scatter(torch.zeros((num_columns + 1) * depth, dtype=torch.uint8, device=qz.device), slot,
-                    valid.to(torch.uint8), reduce="amax")
-    slots = torch.nonzero(taken).squeeze(1).int()  # (column id, padded z), column ids from 1
-    column_id = slots // depth
-    return (column_id - 1) * out_depth + (slots - column_id * depth - 1)
 
 
 def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], table: SiteTable,
@@ -339,8 +341,7 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
 
     Stage 1 selects the output's bird's-eye columns from the per-axis candidates (:func:`_axis_candidates`) of
     the input's columns (or of its sites, where the table does not list its columns); stage 2 the z of each
-    output column, from the input columns' z masks or, for grids too deep for them, from every site's
-    candidates."""
+    output column, from the input columns' z masks."""
     out_depth = out_shape[0]
     depth, height, width = (n + 2 for n in out_shape)  # padded by one cell on both sides
     device = idx.device
@@ -349,9 +350,7 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
     def candidates(coord, axis):
         return _axis_candidates(coord, geometry.stride[axis], geometry.padding[axis], taps[axis], out_shape[axis])
 
-    by_masks = table.padded[0] <= _MASK_DEPTH
-    # The candidate marking of stage 2 reuses stage 1's per-site candidates, so it takes stage 1 from the sites.
-    if by_masks and table.column_axes is not None:
+    if table.column_axes is not None:
         in_b, in_y, in_x = table.column_axes
     else:
         in_b, in_y, in_x = idx[:, 0], idx[:, 2], idx[:, 3]
@@ -362,12 +361,7 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
     column_x = columns - rest * width - 1
     column_b = rest // height
     column_y = rest - column_b * height - 1
-    if by_masks:
-        flat = _slots_from_column_masks(table, idx, (column_b, column_y, column_x), geometry, out_depth)
-    else:
-        qz, vz = candidates(idx[:, 1], 0)
-        cell_yx = (in_b[None, None, :] * height + qy[:, None, :] + 1) * width + qx[None, :, :] + 1
-        flat = _slots_from_candidates(qz, vz, vy, vx, cell_yx, column_of_cell, num_columns, out_depth)
+    flat = _slots_from_column_masks(table, idx, (column_b, column_y, column_x), geometry, out_depth)
     num_out = flat.shape[0]
     rank = flat // out_depth
     z = flat - rank * out_depth
