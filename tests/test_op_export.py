@@ -82,7 +82,7 @@ def test_sparse_maps_and_gemm_on_real_frames(sparse_session, kitti_dir, frame):
 def test_sparse_maps_are_the_same_in_openvino(sparse_session, kitti_dir):
     """The same file on OpenVINO's CPU plugin, as the OpenVINO runtime compiles it (lookups as Gather), on a full
     sweep: the strided conv's output sites identical, the features as close as onnxruntime's. OpenVINO divides
-    int32 in float32 and ran int64 arithmetic in 32 bits; z masks built on either lost output sites here."""
+    int32 in float32: z masks shifted by divisions lost output sites on this sweep and failed here."""
     import openvino as ov
 
     _, session, path = sparse_session

@@ -320,7 +320,7 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     for k in range(1, under.shape[0]):
         mask = mask | under[k]  # [C_out] or [words, C_out]
     # Output z reads the slots z * s - p + low + t (t the z taps): a window of bits per output z, in one word or
-    # straddling two, and-ed with the or-ed masks. No shifts: OpenVINO's CPU plugin divides int32 in float32,
+    # straddling several, and-ed with the or-ed masks word by word. No shifts: OpenVINO's CPU plugin divides int32 in float32,
     # which rounds masks above 2**24 (the first level's words use 31 bits), and the and is needed anyway.
     first = [z * geometry.stride[0] - pz + table.low[0] for z in range(out_depth)]
     hit = None
