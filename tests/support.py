@@ -8,8 +8,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tadp.core.cloud_formats import read_cloud
+from tadp.runtime.openvino_backend import openvino_available
+
+needs_openvino = pytest.mark.skipif(not openvino_available(),
+                                    reason="OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
 
 FRAMES = ("000000", "000001", "000002", "000003", "000004", "000005", "000008")
 # KITTI car range and voxel size (x, y, z), giving the 1408 x 1600 x 40 grid.

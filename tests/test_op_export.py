@@ -13,9 +13,9 @@ import torch
 from tadp.models.ops import sparse as sp
 from tadp.models.ops.lookup import sparse_nonzero
 from tadp.models.ops.deform_conv import DeformConv2d
-from tadp.runtime.openvino_backend import lookups_as_gather, openvino_available
+from tadp.runtime.openvino_backend import lookups_as_gather
 from support import KITTI_SHAPE as SHAPE
-from support import load_frame, voxel_indices
+from support import load_frame, needs_openvino, voxel_indices
 
 
 def export(module, args, dynamic_shapes, path, input_names):
@@ -77,8 +77,7 @@ def test_sparse_maps_and_gemm_on_real_frames(sparse_session, kitti_dir, frame):
     check_sparse(*sparse_session[:2], voxel_indices(load_frame(kitti_dir, frame)))
 
 
-@pytest.mark.skipif(not openvino_available(), reason="OpenVINO is not installed (pip install 'tadp[openvino]'; "
-                                                    "CI installs it)")
+@needs_openvino
 def test_sparse_maps_are_the_same_in_openvino(sparse_session, kitti_dir):
     """The same file on OpenVINO's CPU plugin, as the OpenVINO runtime compiles it (lookups as Gather), on a full
     sweep: the strided conv's output sites identical, the features as close as onnxruntime's. OpenVINO divides

@@ -15,10 +15,8 @@ from tadp.core.geometry import bev_iou
 from tadp.runtime.detector import Detector
 from tadp.runtime.openvino_backend import (OpenVinoCompileError, cpu_capabilities, lookups_as_gather,
                                            openvino_available, openvino_bf16_supported, voxelizer_kept_f32)
-from support import FRAMES, load_frame
+from support import FRAMES, load_frame, needs_openvino
 
-needs_openvino = pytest.mark.skipif(not openvino_available(),
-                                    reason="OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
 needs_bf16_units = pytest.mark.skipif(
     not openvino_bf16_supported(),
     reason="this CPU has no bf16 units (AMX or AVX-512 BF16; OpenVINO's capabilities: "
