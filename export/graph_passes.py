@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-__all__ = ["uniform_initializers_to_ops", "drop_index_casts"]
+__all__ = ["uniform_initializers_to_ops", "drop_index_casts", "squeeze_nonzero_directly"]
 
 # Operators whose second input is an index tensor that ONNX allows to be int32 or int64.
 _INT32_INDEX_OPS = {"Gather", "GatherElements", "ScatterElements"}
@@ -74,3 +74,68 @@ def drop_index_casts(model: onnx.ModelProto) -> int:
     for node in dropped:
         graph.node.remove(node)
     return len(dropped)
+
+
+def _constant_values(model: onnx.ModelProto) -> dict[str, np.ndarray]:
+    values = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+            values[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    return values
+
+
+def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
+    """Rewrite ``NonZero -> Transpose(perm=[1, 0]) -> Squeeze(axes=[1])``, the exporter's form of
+    ``torch.nonzero(x).squeeze(1)`` for a 1-D ``x``, as ``NonZero -> Squeeze(axes=[0])``. Returns how many
+    Transposes were removed.
+
+    ONNX's NonZero gives ``[rank, n]`` and torch's ``[n, rank]``, so the exporter transposes, and for a 1-D input
+    that Transpose copies the ``n`` int64 positions only to drop the axis again: 30-60 us per site selection in
+    onnxruntime, 12 of them in the paper preset's index maps. A Squeeze of axis 1 only succeeds where that axis
+    has size 1, so the pattern itself says the input was 1-D. ``Shape`` readers of the transposed ``[n, 1]`` that
+    take its first entry (``start=0, end=1``, the exporter's ``size(0)``) read ``Shape(start=1, end=2)`` of the
+    NonZero output instead; a Transpose with any other reader is kept."""
+    graph = model.graph
+    constants = _constant_values(model)
+    outputs = {o.name for o in graph.output}
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    producer = {name: node for node in graph.node for name in node.output}
+
+    def attribute(node, name, default=None):
+        return next((helper.get_attribute_value(a) for a in node.attribute if a.name == name), default)
+
+    def squeezes_axis_one(node) -> bool:
+        return (node.op_type == "Squeeze" and len(node.input) == 2 and node.input[1] in constants
+                and [int(a) for a in np.ravel(constants[node.input[1]])] == [1])
+
+    def takes_first_dim(node) -> bool:
+        return node.op_type == "Shape" and attribute(node, "start", 0) == 0 and attribute(node, "end") == 1
+
+    axis_zero = "squeeze_nonzero_directly__axis0"
+    removed = []
+    for node in graph.node:
+        source = producer.get(node.input[0]) if node.op_type == "Transpose" else None
+        if source is None or source.op_type != "NonZero" or list(attribute(node, "perm", [])) != [1, 0]:
+            continue
+        uses = readers.get(node.output[0], [])
+        if node.output[0] in outputs or not uses or not all(squeezes_axis_one(u) or takes_first_dim(u) for u in uses):
+            continue
+        if not any(squeezes_axis_one(u) for u in uses):
+            continue
+        for use in uses:
+            use.input[0] = source.output[0]
+            if use.op_type == "Squeeze":
+                use.input[1] = axis_zero
+            else:
+                kept = [a for a in use.attribute if a.name not in ("start", "end")]
+                del use.attribute[:]
+                use.attribute.extend([*kept, helper.make_attribute("start", 1), helper.make_attribute("end", 2)])
+        removed.append(node)
+    for node in removed:
+        graph.node.remove(node)
+    if removed and axis_zero not in constants:
+        graph.initializer.append(numpy_helper.from_array(np.array([0], dtype=np.int64), axis_zero))
+    return len(removed)

@@ -71,10 +71,13 @@ class SingleStageDetector(nn.Module):
         return self.voxelizer(points)
 
     def bev_map(self, features: torch.Tensor, indices: torch.Tensor, batch_size: int) -> torch.Tensor:
-        """Voxel features at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``."""
+        """Voxel features at ``indices [V, 4]`` (batch, z, y, x) -> BEV map ``[B, C * D, H, W]``; at most the
+        voxelizer's cap of voxels per sample."""
         if self.vfe is not None:
             features = self.vfe(features)
-        x = spconv.SparseConvTensor(features, indices, self.sparse_shape, batch_size)
+        cap = getattr(self.voxelizer, "max_voxels", None)
+        x = spconv.SparseConvTensor(features, indices, self.sparse_shape, batch_size,
+                                    max_sites=None if cap is None else cap * batch_size)
         if self.backbone_3d is not None:
             x = self.backbone_3d(x)
         return self.map_to_bev(x)

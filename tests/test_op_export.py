@@ -30,26 +30,28 @@ def export(module, args, dynamic_shapes, path, input_names):
 
 
 class SparseChain(torch.nn.Module):
-    """A submanifold conv, a strided conv recording a key, and its inverse: every map kind once."""
+    """A submanifold conv, a strided conv recording a key, and its inverse: every map kind once. ``max_sites``
+    below 65,536 makes the first level's column table int16 (``index_maps.build_site_table``)."""
 
-    def __init__(self):
+    def __init__(self, max_sites: int | None = None):
         super().__init__()
+        self.max_sites = max_sites
         self.subm = sp.SubMConv3d(4, 8, 3, padding=1, indice_key="subm1")
         self.down = sp.SparseConv3d(8, 16, 3, stride=2, padding=1, indice_key="down1")
         self.up = sp.SparseInverseConv3d(16, 4, 3, indice_key="down1")
 
     def forward(self, features, indices):
-        x = sp.SparseConvTensor(features, indices, SHAPE, 1)
+        x = sp.SparseConvTensor(features, indices, SHAPE, 1, max_sites=self.max_sites)
         a = self.subm(x)
         b = self.down(a)
         c = self.up(b)
         return a.features, b.features, b.indices, c.features
 
 
-@pytest.fixture(scope="module")
-def sparse_session(tmp_path_factory):
+@pytest.fixture(scope="module", params=[None, 65535], ids=["int32-column-ids", "int16-column-ids"])
+def sparse_session(request, tmp_path_factory):
     torch.manual_seed(0)
-    module = SparseChain().eval()
+    module = SparseChain(request.param).eval()
     rng = np.random.default_rng(0)
     indices = np.unique(np.concatenate([np.zeros((500, 1)), rng.integers(0, SHAPE, (500, 3))], 1), axis=0)
     indices = torch.from_numpy(indices.astype(np.int32))

@@ -67,7 +67,7 @@ LAYERS = [
 ]
 
 
-def run_both(layer, kwargs, indices, shape, batch_size, cin=4, cout=8, seed=0):
+def run_both(layer, kwargs, indices, shape, batch_size, cin=4, cout=8, seed=0, max_sites=None):
     spconv = spconv_module()
     torch.manual_seed(seed)
     mine = getattr(ours, layer)(cin, cout, **kwargs)
@@ -75,7 +75,7 @@ def run_both(layer, kwargs, indices, shape, batch_size, cin=4, cout=8, seed=0):
     ref.load_state_dict(mine.state_dict())
     idx = torch.from_numpy(indices)
     features = torch.randn(len(idx), cin)
-    out_mine = mine(ours.SparseConvTensor(features, idx, shape, batch_size))
+    out_mine = mine(ours.SparseConvTensor(features, idx, shape, batch_size, max_sites=max_sites))
     out_ref = ref(spconv.SparseConvTensor(features, idx, shape, batch_size))
     return out_mine, out_ref
 
@@ -110,10 +110,33 @@ def test_output_sites_from_multi_word_z_masks(layer, kwargs, mask_bits, monkeypa
         assert_same_sparse(*run_both(layer, kwargs, indices, shape, 2))
 
 
+@pytest.mark.parametrize("layer,kwargs", [LAYERS[0], LAYERS[2], LAYERS[5]], ids=lambda v: str(v))
+def test_int16_column_ids_up_to_their_bound(layer, kwargs):
+    """Where the sites are known to be fewer than 65,536 (``max_sites``), the input level's column table is int16,
+    ids 1..N stored as ``id - 32768``. At the bound itself, 65,535 sites (the last id stored as 32767, the empty
+    column as -32768), the maps are still spconv's; one site more is an int32 table."""
+    shape = [41, 100, 90]  # 43 padded z slots: two mask words
+    indices = clustered_indices(np.random.default_rng(5), shape, 160000, batch_size=2)
+    indices = indices[np.random.default_rng(6).permutation(len(indices))[:65535]]
+    assert len(indices) == 65535
+    assert_same_sparse(*run_both(layer, kwargs, indices, shape, 2, cout=2, max_sites=65535))
+    table = index_maps.build_site_table(torch.from_numpy(indices), shape, 2, max_sites=65535)
+    assert table.column_of_cell.dtype == torch.int16 and int(table.column_of_cell.max()) == 65535 - 32768
+    assert index_maps.build_site_table(torch.from_numpy(indices), shape, 2, max_sites=65536).column_of_cell.dtype \
+        == torch.int32
+
+
+def test_more_sites_than_max_sites_is_an_error():
+    indices = torch.tensor([[0, 0, 0, 0], [0, 1, 1, 1]], dtype=torch.int32)
+    with pytest.raises(ValueError, match="max_sites=1"):
+        ours.SparseConvTensor(torch.zeros(2, 4), indices, [4, 4, 4], 1, max_sites=1)
+
+
 @pytest.mark.parametrize("frame", ["000005"])
 def test_backbone_chain_matches_spconv_on_a_real_frame(kitti_dir, frame):
     """VoxelBackBone8x's geometry (three stride-2 convs, conv_out's (3, 1, 1) one), a few channels, on a full
-    sweep: each strided conv past the first takes its candidates from the previous level's columns."""
+    sweep: each strided conv past the first takes its candidates from the previous level's columns. With a bound
+    on the sites below 65,536, as the detector passes its voxelizer's cap: the first level's column ids in int16."""
     spconv = spconv_module()
 
     def chain(lib):
@@ -134,7 +157,7 @@ def test_backbone_chain_matches_spconv_on_a_real_frame(kitti_dir, frame):
     ref.load_state_dict(mine.state_dict())
     features = torch.randn(len(idx), 4)
     with torch.no_grad():
-        out_mine = mine(ours.SparseConvTensor(features, idx, KITTI_SHAPE, 1))
+        out_mine = mine(ours.SparseConvTensor(features, idx, KITTI_SHAPE, 1, max_sites=65535))
         out_ref = ref(spconv.SparseConvTensor(features, idx, KITTI_SHAPE, 1))
     assert out_mine.spatial_shape == [2, 200, 176]
     assert_same_sparse(out_mine, out_ref)

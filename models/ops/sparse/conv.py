@@ -162,12 +162,13 @@ class _SparseConv3d(SparseModule):
                     raise ValueError(f"indice_key {self.indice_key!r} is shared by convolutions of different "
                                      f"kind, kernel or dilation")
                 return recorded
-            built = submanifold_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables)
+            built = submanifold_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables,
+                                          x.max_sites)
         else:
             if recorded is not None:
                 raise ValueError(f"indice_key {self.indice_key!r} already exists in this sparse tensor "
                                  f"(only submanifold convolutions reuse maps)")
-            built = conv_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables)
+            built = conv_index_map(x.indices, x.spatial_shape, x.batch_size, self.geometry, x.site_tables, x.max_sites)
         if self.indice_key is not None:
             x.indice_dict[self.indice_key] = built
         return built
@@ -179,11 +180,12 @@ class _SparseConv3d(SparseModule):
         index_map = self.index_map(x)
         features = gather_gemm(x.features, index_map.neighbors, self.weight, self.bias)
         if index_map.out_indices is x.indices:  # submanifold: the output sites are the input's
-            tables = x.site_tables
+            tables, max_sites = x.site_tables, x.max_sites
         else:
             tables = [index_map.out_table] if index_map.out_table is not None else []
+            max_sites = None
         return SparseConvTensor(features, index_map.out_indices, index_map.out_spatial_shape, x.batch_size,
-                                x.indice_dict, tables)
+                                x.indice_dict, tables, max_sites)
 
     def extra_repr(self) -> str:
         g = self.geometry

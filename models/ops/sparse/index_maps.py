@@ -125,12 +125,15 @@ class SiteTable:
     """Row lookup for a set of unique sites, padded by a margin so that offset lookups need no bounds checks.
 
     Attributes:
-        column_of_cell (Tensor[B * Hp * Wp], int32): column id (1..C) of each cell of the padded bird's-eye
-            grid; 0, an empty column, for unoccupied and margin cells (so the table starts as zeros, one memset,
-            rather than zeros plus a fill value, a second pass over the grid). Ids need not be compact: an input
-            level's table names a column by one of its sites (C = N), an output level's by rank.
+        column_of_cell (Tensor[B * Hp * Wp], int32 or int16): column id (1..C) of each cell of the padded
+            bird's-eye grid, stored as ``id - id_shift``; id 0, an empty column, for unoccupied and margin cells
+            (so the table starts as one value, one memset). Ids need not be compact: an input level's table
+            names a column by one of its sites (C = N), an output level's by rank. Read it with
+            :meth:`stored_columns`.
         row_of_column_z (Tensor[(C + 1) * Dp], int32): row of site (column, padded z); ``N`` where none.
         low, high (tuple): margins below and above each axis (z, y, x); padded (tuple): padded grid ``(Dp, Hp, Wp)``.
+        id_shift (int): 0 for an int32 table; 32768 for an int16 one, which holds ids 0..65535 (see
+            :func:`build_site_table`).
         column_axes (tuple | None): ``(b, y, x)`` of column ids 1..C, three ``[C]`` int32 tensors in unpadded
             coordinates, where the table's builder had them (an output level's): a strided conv leaving the level
             then selects its output columns from these C columns instead of all sites (2.2-2.4 sites per column
@@ -144,6 +147,12 @@ class SiteTable:
     batch_size: int
     high: Triple = (0, 0, 0)
     column_axes: tuple | None = None
+    id_shift: int = 0
+
+    def stored_columns(self, cells: torch.Tensor) -> torch.Tensor:
+        """``column_of_cell[cells]`` as int32: the column ids minus :attr:`id_shift`, which callers add to a
+        constant of their own arithmetic rather than in a pass of its own."""
+        return _stored_columns(self.column_of_cell, cells)
 
     def covers(self, low: Triple, high: Triple) -> bool:
         return all(a >= b for a, b in zip(self.low + self.high, low + high))
@@ -156,14 +165,26 @@ def kernel_offsets(kernel_size: Triple) -> torch.Tensor:
     return torch.stack(grid, dim=-1).reshape(-1, 3)
 
 
+_INT16_IDS = 1 << 16  # column ids an int16 table holds, stored shifted by half of that
+
+
+def _stored_columns(column_of_cell: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    stored = lookup(column_of_cell, cells)
+    return stored if stored.dtype == torch.int32 else stored.int()
+
+
 def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-                     low: Triple = (0, 0, 0), high: Triple = (0, 0, 0)) -> SiteTable:
+                     low: Triple = (0, 0, 0), high: Triple = (0, 0, 0), max_sites: int | None = None) -> SiteTable:
     """The lookup table of the sites ``indices [N, 4]`` (int32, unique) in a ``(D, H, W)`` grid, padded by
     ``low`` / ``high`` cells per axis (z, y, x).
 
     A column is named by one of its sites (the last one, by a scatter-max of ``row + 1``) rather than by its rank
     among the occupied columns: no NonZero over the bird's-eye grid (2.3M cells at KITTI's full resolution) and
-    no second scatter, for a row table of ``(N + 1) * Dp`` entries instead of ``(C + 1) * Dp``."""
+    no second scatter, for a row table of ``(N + 1) * Dp`` entries instead of ``(C + 1) * Dp``.
+
+    ``max_sites``: a bound on ``N`` the caller guarantees (the voxelizer's cap). Below 65,536 the column table
+    is int16, ids stored as ``id - 32768``: at KITTI's full resolution that halves the 9 MB that are filled and
+    copied (in onnxruntime, ScatterElements 1.5 -> 0.8 ms on KITTI 000008)."""
     padded = tuple(n + lo + hi for n, lo, hi in zip(spatial_shape, low, high))
     depth, height, width = padded
     idx = indices.int()
@@ -171,27 +192,34 @@ def build_site_table(indices: torch.Tensor, spatial_shape: list[int], batch_size
     num_sites = idx.shape[0]
     cell = (idx[:, 0] * height + idx[:, 2] + low[1]) * width + idx[:, 3] + low[2]
     num_cells = batch_size * height * width
-    column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=device), cell,
-                             arange32(1, num_sites, device), reduce="amax")
-    slot = lookup(column_of_cell, cell) * depth + idx[:, 1] + low[0]
+    ids = arange32(1, num_sites, device)
+    if max_sites is not None and max_sites < _INT16_IDS:
+        shift = _INT16_IDS // 2
+        empty = torch.full((num_cells,), -shift, dtype=torch.int16, device=device)
+        column_of_cell = scatter(empty, cell, (ids - shift).to(torch.int16), reduce="amax")
+    else:
+        shift = 0
+        column_of_cell = scatter(torch.zeros(num_cells, dtype=torch.int32, device=device), cell, ids, reduce="amax")
+    slot = _stored_columns(column_of_cell, cell) * depth + idx[:, 1] + (low[0] + shift * depth)
     row_of_column_z = torch.full(((num_sites + 1) * depth,), num_sites, dtype=torch.int32, device=device)
     row_of_column_z = scatter(row_of_column_z, slot, arange32(0, num_sites, device))
-    return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high))
+    return SiteTable(column_of_cell, row_of_column_z, tuple(low), padded, batch_size, tuple(high), id_shift=shift)
 
 
 def site_table(tables: list[SiteTable] | None, indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-               low: Triple, high: Triple) -> SiteTable:
+               low: Triple, high: Triple, max_sites: int | None = None) -> SiteTable:
     """A table of ``indices`` with at least the margins ``low`` / ``high``: one from ``tables`` (the tables
     already built for these sites, shared by every convolution of a level) or a new one, added to it. A new
     table gets the larger of the two margins on both sides, so the level's other convolutions (a submanifold
-    conv and the strided conv that leaves the level) can use it too; wider margins change no row."""
+    conv and the strided conv that leaves the level) can use it too; wider margins change no row. ``max_sites``:
+    see :func:`build_site_table`."""
     if tables is None:
-        return build_site_table(indices, spatial_shape, batch_size, low, high)
+        return build_site_table(indices, spatial_shape, batch_size, low, high, max_sites)
     for table in tables:
         if table.covers(low, high):
             return table
     margin = tuple(max(a, b, c) for a, b, c in zip(low, high, (1, 1, 1)))
-    table = build_site_table(indices, spatial_shape, batch_size, margin, margin)
+    table = build_site_table(indices, spatial_shape, batch_size, margin, margin, max_sites)
     tables.append(table)
     return table
 
@@ -220,8 +248,8 @@ def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: 
     x0 = x + (base_shift[2] + table.low[2])
     cell0 = (b * height + y0) * width + x0  # [M]
     yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
-    columns = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
-    z0 = z + (base_shift[0] + table.low[0])
+    columns = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
+    z0 = z + (base_shift[0] + table.low[0] + table.id_shift * depth)
     base = (columns * depth + z0[None, :]).t()  # [M, ky * kx]
     slots = torch.cat([base + t if t else base for t in taps[0]], dim=1) if len(taps[0]) > 1 else base  # [M, K]
     return lookup(table.row_of_column_z, slots)
@@ -232,12 +260,15 @@ def _taps(geometry: ConvGeometry) -> tuple:
 
 
 def submanifold_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-                          geometry: ConvGeometry, tables: list[SiteTable] | None = None) -> IndexMap:
-    """Submanifold map: outputs are the input sites; tap ``k`` reads the site at ``(k - ks // 2) * dilation``."""
+                          geometry: ConvGeometry, tables: list[SiteTable] | None = None,
+                          max_sites: int | None = None) -> IndexMap:
+    """Submanifold map: outputs are the input sites; tap ``k`` reads the site at ``(k - ks // 2) * dilation``.
+    ``tables``: the sites' tables, shared with the level's other convolutions; ``max_sites``: a guaranteed bound
+    on the number of sites (:func:`build_site_table`)."""
     if any(k % 2 == 0 for k in geometry.kernel_size):
         raise ValueError(f"submanifold convolution needs odd kernel sizes, got {geometry.kernel_size}")
     reach = tuple((k // 2) * d for k, d in zip(geometry.kernel_size, geometry.dilation))
-    table = site_table(tables, indices, spatial_shape, batch_size, reach, reach)
+    table = site_table(tables, indices, spatial_shape, batch_size, reach, reach, max_sites)
     neighbors = gather_neighbors(table, indices, tuple(-r for r in reach), _taps(geometry))
     return IndexMap(indices, list(spatial_shape), neighbors, indices, list(spatial_shape), geometry, subm=True)
 
@@ -280,13 +311,15 @@ def _column_z_masks(table: SiteTable, indices: torch.Tensor, words: int) -> torc
     Sites are unique, so each (column, z) bit is added once and the scatter-add is a bitwise or."""
     depth, height, width = table.padded
     b, z, y, x = indices[:, 0], indices[:, 1], indices[:, 2], indices[:, 3]
-    column = lookup(table.column_of_cell, (b * height + y + table.low[1]) * width + x + table.low[2])
+    column = table.stored_columns((b * height + y + table.low[1]) * width + x + table.low[2])
     slot = z + table.low[0]
     device = indices.device
     bits = lookup(torch.tensor([1 << (j % _MASK_BITS) for j in range(depth)], dtype=torch.int32, device=device), slot)
-    if words > 1:
-        word = lookup(torch.tensor([j // _MASK_BITS for j in range(depth)], dtype=torch.int32, device=device), slot)
-        column = column * words + word
+    if words > 1:  # the word of each slot, with the shift of int16 ids folded in
+        word_of_slot = [j // _MASK_BITS + table.id_shift * words for j in range(depth)]
+        column = column * words + lookup(torch.tensor(word_of_slot, dtype=torch.int32, device=device), slot)
+    elif table.id_shift:
+        column = column + table.id_shift
     masks = torch.zeros(table.row_of_column_z.shape[0] // depth * words, dtype=torch.int32, device=device)
     return scatter(masks, column, bits, reduce="sum")
 
@@ -312,16 +345,19 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     masks = _column_z_masks(table, indices, words)
     cell0 = (b * height + y * sy + (table.low[1] - py)) * width + x * sx + (table.low[2] - px)  # [C_out]
     yx_offsets = torch.tensor([dy * width + dx for dy in ty for dx in tx], dtype=torch.int32, device=device)
-    column = lookup(table.column_of_cell, yx_offsets[:, None] + cell0[None, :])  # [ky * kx, C_out]
+    column = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, C_out]
     if words > 1:
-        column = (column * words)[:, None, :] + arange32(0, words, device)[None, :, None]  # [ky * kx, words, C_out]
+        word = arange32(table.id_shift * words, words, device)  # the shift of int16 ids folded in
+        column = (column * words)[:, None, :] + word[None, :, None]  # [ky * kx, words, C_out]
+    elif table.id_shift:
+        column = column + table.id_shift
     under = lookup(masks, column)
     mask = under[0]
     for k in range(1, under.shape[0]):
         mask = mask | under[k]  # [C_out] or [words, C_out]
     # Output z reads the slots z * s - p + low + t (t the z taps): a window of bits per output z, in one word or
-    # straddling several, and-ed with the or-ed masks word by word. No shifts: OpenVINO's CPU plugin divides int32 in float32,
-    # which rounds masks above 2**24 (the first level's words use 31 bits), and the and is needed anyway.
+    # straddling several, and-ed with the or-ed masks word by word. No shifts: OpenVINO's CPU plugin divides int32
+    # in float32, which rounds masks above 2**24 (the first level's words use 31 bits), and the and is needed anyway.
     first = [z * geometry.stride[0] - pz + table.low[0] for z in range(out_depth)]
     hit = None
     for w in range(words):
@@ -401,12 +437,13 @@ def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple
 
 
 def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: int,
-                   geometry: ConvGeometry, tables: list[SiteTable] | None = None) -> IndexMap:
+                   geometry: ConvGeometry, tables: list[SiteTable] | None = None,
+                   max_sites: int | None = None) -> IndexMap:
     """Map of a regular (strided, padded) sparse convolution.
 
     Output ``o`` reads input ``i = o * stride - padding + k * dilation`` through tap ``k``, so the output sites
     are every ``o`` with at least one active input in its window, exactly spconv's set, found in the two
-    selection stages of :func:`_output_sites`.
+    selection stages of :func:`_output_sites`. ``tables`` and ``max_sites`` as for :func:`submanifold_index_map`.
     """
     idx = indices.int()
     out_shape = geometry.output_shape(spatial_shape)
@@ -415,7 +452,7 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     low = tuple(geometry.padding)
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
-    table = site_table(tables, indices, spatial_shape, batch_size, low, high)
+    table = site_table(tables, indices, spatial_shape, batch_size, low, high, max_sites)
     out_indices, out_axes, out_table = _output_sites(idx, batch_size, out_shape, table, geometry)
     base = tuple(a if st == 1 else a * st for a, st in zip(out_axes, (1, *geometry.stride)))
     neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)

@@ -22,6 +22,9 @@ class SparseConvTensor:
             by :meth:`replace_feature`, so later layers (submanifold reuse, inverse convs) find them.
         site_tables (list): row-lookup tables of these sites (``index_maps.SiteTable``), built once and shared
             by every convolution that reads these sites.
+        max_sites (int | None): a bound on N the caller guarantees (a voxelizer's cap times the batch). It lets
+            the tables of these sites use narrower integers (``index_maps.build_site_table``); more sites than
+            that is an error. Not carried to the outputs of a strided convolution, which can have more sites.
     """
 
     features: torch.Tensor
@@ -30,6 +33,7 @@ class SparseConvTensor:
     batch_size: int
     indice_dict: dict = field(default_factory=dict)
     site_tables: list = field(default_factory=list)
+    max_sites: int | None = None
 
     def __post_init__(self) -> None:
         self.spatial_shape = [int(s) for s in self.spatial_shape]
@@ -44,11 +48,15 @@ class SparseConvTensor:
         if int(self.batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         self.batch_size = int(self.batch_size)
+        num_sites = self.indices.shape[0]
+        # A traced size (export) is bounded by the graph that made it (the voxelizer's cap), not checked here.
+        if self.max_sites is not None and isinstance(num_sites, int) and num_sites > self.max_sites:
+            raise ValueError(f"{num_sites} sites, more than max_sites={self.max_sites}")
 
     def replace_feature(self, features: torch.Tensor) -> "SparseConvTensor":
         """The same sites (and recorded index maps) with new features ``[N, C']``."""
         return SparseConvTensor(features, self.indices, self.spatial_shape, self.batch_size, self.indice_dict,
-                                self.site_tables)
+                                self.site_tables, self.max_sites)
 
     def find_indice_pair(self, key: str | None):
         """The index map recorded under ``key``, or None (spconv's name for the lookup)."""

@@ -1,0 +1,86 @@
+"""The exporter's graph rewrites (``tadp.export.graph_passes``): each changes nodes, never values.
+
+Each pass runs on a graph as ``torch.onnx.export`` writes it, and onnxruntime's outputs before and after it are
+compared on several inputs, empty ones included."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from tadp.export.graph_passes import squeeze_nonzero_directly
+
+
+def exported(module: torch.nn.Module, example: torch.Tensor) -> onnx.ModelProto:
+    program = torch.onnx.export(module, (example,), dynamo=True, opset_version=18, verbose=False,
+                                dynamic_shapes=({0: torch.export.Dim("n", min=0)},))
+    return program.model_proto
+
+
+def run(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, {session.get_inputs()[0].name: x})
+
+
+def op_count(model: onnx.ModelProto, op_type: str) -> int:
+    return sum(node.op_type == op_type for node in model.graph.node)
+
+
+class PositionsAndCount(torch.nn.Module):
+    """``torch.nonzero(x).squeeze(1)`` as the index maps use it, with its length read as ``size(0)``."""
+
+    def forward(self, flags):
+        positions = torch.nonzero(flags).squeeze(1).int()
+        return positions, torch.arange(positions.shape[0], dtype=torch.int32) * 2
+
+
+class PositionsAsRows(torch.nn.Module):
+    """The transposed ``[n, 1]`` is an output too: the Transpose must stay."""
+
+    def forward(self, flags):
+        rows = torch.nonzero(flags)
+        return rows, rows.squeeze(1).int()
+
+
+INPUTS = [np.array([0, 3, 0, 0, 1, 7], np.int32), np.zeros(5, np.int32), np.ones(4, np.int32),
+          np.zeros(0, np.int32)]
+
+
+def test_squeeze_nonzero_directly_drops_the_transpose_and_keeps_every_value():
+    model = exported(PositionsAndCount(), torch.tensor([0, 1, 1, 0], dtype=torch.int32))
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    assert op_count(model, "Transpose") == 1 and op_count(model, "Shape") >= 1
+    assert squeeze_nonzero_directly(model) == 1
+    onnx.checker.check_model(model, full_check=True)
+    assert op_count(model, "Transpose") == 0
+    for x in INPUTS:
+        expected = run(before, x)
+        got = run(model, x)
+        assert [g.shape for g in got] == [e.shape for e in expected]
+        for g, e in zip(got, expected):
+            np.testing.assert_array_equal(g, e)
+        np.testing.assert_array_equal(got[0], np.flatnonzero(x))
+    assert squeeze_nonzero_directly(model) == 0  # nothing left to rewrite
+
+
+def test_squeeze_nonzero_directly_keeps_a_transpose_that_is_read_otherwise():
+    model = exported(PositionsAsRows(), torch.tensor([0, 1, 1, 0], dtype=torch.int32))
+    assert squeeze_nonzero_directly(model) == 0
+    assert op_count(model, "Transpose") == 1
+    got = run(model, INPUTS[0])
+    assert got[0].shape == (3, 1)
+
+
+def test_no_nonzero_transpose_is_left_in_the_exported_detector(shipped_onnx):
+    """In the shipped file (and the unsimplified copy the benchmark profiles) every NonZero of the index maps
+    feeds its Squeeze directly."""
+    path, _ = shipped_onnx
+    for file in (path, path.with_suffix(".unsimplified.onnx")):
+        model = onnx.load(file, load_external_data=False)
+        producer = {name: node for node in model.graph.node for name in node.output}
+        transposed = [node for node in model.graph.node if node.op_type == "Transpose"
+                      and node.input[0] in producer and producer[node.input[0]].op_type == "NonZero"]
+        assert op_count(model, "NonZero") >= 8 and not transposed
