@@ -224,7 +224,8 @@ def site_table(tables: list[SiteTable] | None, indices: torch.Tensor, spatial_sh
     return table
 
 
-def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: Triple, taps: tuple) -> torch.Tensor:
+def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: Triple, taps: tuple,
+                     columns: torch.Tensor | None = None) -> torch.Tensor:
     """Rows ``[M, K]`` (int32) of the sites at ``(z, y, x) + base_shift + (tz, ty, tx)`` for every tap
     combination (z-outer, x-inner); ``N`` where absent. The table's margins must cover every offset.
 
@@ -237,18 +238,22 @@ def gather_neighbors(table: SiteTable, sites: torch.Tensor | tuple, base_shift: 
     broadcasts over a long inner axis about 10x faster than over a short one) and transposed; the row lookup is
     site-major, its z taps concatenated from scalar adds. Transposing the ``[K, M]`` rows instead, as before,
     moved 3x more and read the row table in ``K`` sweeps over all sites rather than ``K`` nearby slots per site:
-    in a graph of the paper preset's maps alone, 58.8 ms on the full sweep 000005 against 52.4."""
+    in a graph of the paper preset's maps alone, 58.8 ms on the full sweep 000005 against 52.4.
+
+    ``columns``: the sites' ``[ky * kx, M]`` column lookup (:meth:`SiteTable.stored_columns`), where the caller has
+    it already (a strided conv's output sites, from their output columns'); ``y`` and ``x`` are not read then."""
     if isinstance(sites, torch.Tensor):
         sites = sites.int()
         sites = (sites[:, 0], sites[:, 1], sites[:, 2], sites[:, 3])
     b, z, y, x = sites
-    ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps[1:])
     depth, height, width = table.padded
-    y0 = y + (base_shift[1] + table.low[1])
-    x0 = x + (base_shift[2] + table.low[2])
-    cell0 = (b * height + y0) * width + x0  # [M]
-    yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
-    columns = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
+    if columns is None:
+        ty, tx = (torch.tensor(t, dtype=torch.int32, device=b.device) for t in taps[1:])
+        y0 = y + (base_shift[1] + table.low[1])
+        x0 = x + (base_shift[2] + table.low[2])
+        cell0 = (b * height + y0) * width + x0  # [M]
+        yx_offsets = (ty[:, None] * width + tx[None, :]).reshape(-1)  # [ky * kx]
+        columns = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, M]
     z0 = z + (base_shift[0] + table.low[0] + table.id_shift * depth)
     base = (columns * depth + z0[None, :]).t()  # [M, ky * kx]
     slots = torch.cat([base + t if t else base for t in taps[0]], dim=1) if len(taps[0]) > 1 else base  # [M, K]
@@ -325,9 +330,10 @@ def _column_z_masks(table: SiteTable, indices: torch.Tensor, words: int) -> torc
 
 
 def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axes: tuple, geometry: ConvGeometry,
-                             out_depth: int) -> torch.Tensor:
+                             out_depth: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Stage 2 of the output sites by the input columns' z masks: which z of each output column has an input in
-    its window. Returns the flat positions ``column_rank * out_depth + z`` (int32, ascending) of the output sites.
+    its window. Returns the flat positions ``column_rank * out_depth + z`` (int32, ascending) of the output sites,
+    and the input columns under each output column (``[ky * kx, C_out]``, :meth:`SiteTable.stored_columns`).
 
     Per output column, the masks of the input columns under its (ky, kx) taps are or-ed; output z reads the
     bits ``z * s - p + kz * d``, one and with a constant window per output z and word. That is ``ky * kx``
@@ -345,7 +351,8 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
     masks = _column_z_masks(table, indices, words)
     cell0 = (b * height + y * sy + (table.low[1] - py)) * width + x * sx + (table.low[2] - px)  # [C_out]
     yx_offsets = torch.tensor([dy * width + dx for dy in ty for dx in tx], dtype=torch.int32, device=device)
-    column = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, C_out]
+    under_columns = table.stored_columns(yx_offsets[:, None] + cell0[None, :])  # [ky * kx, C_out]
+    column = under_columns
     if words > 1:
         word = arange32(table.id_shift * words, words, device)  # the shift of int16 ids folded in
         column = (column * words)[:, None, :] + word[None, :, None]  # [ky * kx, words, C_out]
@@ -366,14 +373,15 @@ def _slots_from_column_masks(table: SiteTable, indices: torch.Tensor, column_axe
             word = mask[w] if words > 1 else mask
             part = word[:, None] & torch.tensor(window, dtype=torch.int32, device=device)[None, :]  # [C_out, D_out]
             hit = part if hit is None else hit | part
-    return torch.nonzero(hit.reshape(-1)).squeeze(1).int()
+    return torch.nonzero(hit.reshape(-1)).squeeze(1).int(), under_columns
 
 
 def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], table: SiteTable,
-                  geometry: ConvGeometry) -> tuple[torch.Tensor, tuple, SiteTable]:
+                  geometry: ConvGeometry) -> tuple[torch.Tensor, tuple, SiteTable, torch.Tensor]:
     """Output sites ``[M, 4]`` (sorted by b, y, x, z) of a regular convolution of the input sites ``idx [N, 4]``
-    (int32) with site table ``table``, the same four columns ``[M]`` apart, and their site table with a margin
-    of one cell on every side (what a following 3x3x3 convolution needs).
+    (int32) with site table ``table``, the same four columns ``[M]`` apart, their site table with a margin
+    of one cell on every side (what a following 3x3x3 convolution needs), and the input columns under each
+    output site (``[ky * kx, M]``, for :func:`gather_neighbors`).
 
     Stage 1 selects the output's bird's-eye columns from the per-axis candidates (:func:`_axis_candidates`) of
     the input's columns (or of its sites, where the table does not list its columns); stage 2 the z of each
@@ -397,10 +405,15 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
     column_x = columns - rest * width - 1
     column_b = rest // height
     column_y = rest - column_b * height - 1
-    flat = _slots_from_column_masks(table, idx, (column_b, column_y, column_x), geometry, out_depth)
+    flat, under_columns = _slots_from_column_masks(table, idx, (column_b, column_y, column_x), geometry, out_depth)
     num_out = flat.shape[0]
     rank = flat // out_depth
     z = flat - rank * out_depth
+    # An output site's input columns are its output column's: read them in ascending rank, not again from the
+    # bird's-eye table at random (9 lookups per site of a 4.5 MB table on KITTI's first level).
+    taps_yx = under_columns.shape[0]
+    column_slot = (arange32(0, taps_yx, device) * num_columns)[:, None] + rank[None, :]  # [ky * kx, M]
+    site_columns = lookup(under_columns.reshape(-1), column_slot)
     b, y, x = (lookup(axis, rank) for axis in (column_b, column_y, column_x))
     out_indices = torch.stack([b, z, y, x], dim=1)
     out_slots = (rank + 1) * depth + z + 1  # column ids start at 1; z padded by one
@@ -408,7 +421,7 @@ def _output_sites(idx: torch.Tensor, batch_size: int, out_shape: list[int], tabl
     row_of_column_z = scatter(row_of_column_z, out_slots, arange32(0, num_out, device))
     out_table = SiteTable(column_of_cell, row_of_column_z, (1, 1, 1), (depth, height, width), batch_size, (1, 1, 1),
                           (column_b, column_y, column_x))
-    return out_indices, (b, z, y, x), out_table
+    return out_indices, (b, z, y, x), out_table, site_columns
 
 
 def _axis_candidates(coord: torch.Tensor, stride: int, padding: int, taps: tuple[int, ...],
@@ -453,9 +466,9 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
     high = tuple(max(0, (o - 1) * st - p + t[-1] - (n - 1)) for o, st, p, t, n in
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high, max_sites)
-    out_indices, out_axes, out_table = _output_sites(idx, batch_size, out_shape, table, geometry)
+    out_indices, out_axes, out_table, site_columns = _output_sites(idx, batch_size, out_shape, table, geometry)
     base = tuple(a if st == 1 else a * st for a, st in zip(out_axes, (1, *geometry.stride)))
-    neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps)
+    neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps, site_columns)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
                     out_table=out_table)
 
