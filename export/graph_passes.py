@@ -90,8 +90,8 @@ def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
     Transposes were removed.
 
     ONNX's NonZero gives ``[rank, n]`` and torch's ``[n, rank]``, so the exporter transposes, and for a 1-D input
-    that Transpose copies the ``n`` int64 positions only to drop the axis again: 30-60 us per site selection in
-    onnxruntime, 12 of them in the paper preset's index maps. A Squeeze of axis 1 only succeeds where that axis
+    that Transpose moves the ``n`` int64 positions only for the axis to be dropped again: 30-60 us each in
+    onnxruntime's profile, 12 of them in the paper preset's index maps. A Squeeze of axis 1 only succeeds where that axis
     has size 1, so the pattern itself says the input was 1-D. ``Shape`` readers of the transposed ``[n, 1]`` that
     take its first entry (``start=0, end=1``, the exporter's ``size(0)``) read ``Shape(start=1, end=2)`` of the
     NonZero output instead; a Transpose with any other reader is kept."""
