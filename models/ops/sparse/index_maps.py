@@ -467,8 +467,9 @@ def conv_index_map(indices: torch.Tensor, spatial_shape: list[int], batch_size: 
                  zip(out_shape, geometry.stride, geometry.padding, taps, spatial_shape))
     table = site_table(tables, indices, spatial_shape, batch_size, low, high, max_sites)
     out_indices, out_axes, out_table, site_columns = _output_sites(idx, batch_size, out_shape, table, geometry)
-    base = tuple(a if st == 1 else a * st for a, st in zip(out_axes, (1, *geometry.stride)))
-    neighbors = gather_neighbors(table, base, tuple(-p for p in geometry.padding), taps, site_columns)
+    b, z, y, x = out_axes  # y and x are not read: the sites' input columns come with them
+    z_in = z if geometry.stride[0] == 1 else z * geometry.stride[0]
+    neighbors = gather_neighbors(table, (b, z_in, y, x), tuple(-p for p in geometry.padding), taps, site_columns)
     return IndexMap(out_indices, out_shape, neighbors, indices, list(spatial_shape), geometry, subm=False,
                     out_table=out_table)
 
