@@ -24,8 +24,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# Test modules spread over TEST_WORKERS processes (pytest-xdist), each module whole in one of them: its
+# module-scoped fixtures (exported files) are built once. TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 $(ONNX): $(STAMP)
 	$(BIN)/tadp export --preset $(PRESET) --out $(ONNX)
