@@ -37,7 +37,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("head", ("dense_head",), ("heads.py", "deform_conv.py"),
           ("cls_probs", "box_maps", "dir_maps", "iou_maps"), ("head",)),
     Stage("decode", (), ("box_coder.py",), ("anchor_boxes", "anchor_scores", "anchor_labels"),
-          ("decode", "decode_all", "_scores", "_boxes", "_per_anchor", "gather")),
+          ("decode", "decode_all", "_scores", "_boxes", "_per_anchor", "of_anchor")),
 )
 STAGE_NAMES = tuple(s.name for s in STAGES)
 # Extra outputs of the stage-by-stage debug export, in order, after the production outputs.

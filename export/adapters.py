@@ -40,8 +40,11 @@ class StagesAdapter(nn.Module):
         indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
         bev = model.bev_map(features, indices, 1)
         neck, geometric = model.neck(bev)
-        maps = model.head(neck, geometric)
-        detections = model.decode(maps)
+        # The production outputs as predict() computes them (a TADH's deformable convolutions sampled at the
+        # decoded anchors only), the stage tensors from the same maps made dense.
+        deferred = model.head(neck, geometric, defer_deformable=True)
+        detections = model.decode(deferred)
+        maps = deferred.with_dense_boxes()
         every = model.decode_all(maps)
         iou = maps.iou if maps.iou is not None else maps.cls_probs.new_zeros(0)
         by_name = {"voxel_features": features, "voxel_coords": coords, "bev_map": bev, "neck_features": neck,

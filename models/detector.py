@@ -10,7 +10,7 @@ from torch import nn
 from .box_coder import apply_direction, decode_boxes
 from .center_head import CenterMaps, decode_every_location, decode_heatmaps
 from .config import DetectorConfig
-from .heads import HeadMaps
+from .heads import TADH, HeadMaps
 from .ops import sparse as spconv
 from .sparse_backbone import HeightCompression, VoxelBackBone8x
 from .voxelizer import Voxelizer
@@ -87,7 +87,12 @@ class SingleStageDetector(nn.Module):
         out = self.backbone_2d(bev)
         return out if isinstance(out, tuple) else (out, None)
 
-    def head(self, features: torch.Tensor, geometric: torch.Tensor | None) -> HeadMaps:
+    def head(self, features: torch.Tensor, geometric: torch.Tensor | None, *,
+             defer_deformable: bool = False) -> HeadMaps:
+        """Neck features -> head maps. ``defer_deformable``: a TADH leaves its deformable box and direction
+        convolutions to be sampled only at the anchors :meth:`decode` selects (batch 1); other heads ignore it."""
+        if defer_deformable and isinstance(self.dense_head, TADH):
+            return self.dense_head(features, geometric, defer_deformable=True)
         return self.dense_head(features, geometric)
 
     def forward(self, clouds: list[torch.Tensor],
@@ -104,11 +109,11 @@ class SingleStageDetector(nn.Module):
         bev = self.bev_map(torch.cat(features), torch.cat(indices), len(clouds))
         return self.head(*self.neck(bev.contiguous(memory_format=memory_format)))
 
-    def maps_for_points(self, points: torch.Tensor) -> HeadMaps:
-        """Head maps of one cloud (batch 1), without decoding."""
+    def maps_for_points(self, points: torch.Tensor, *, defer_deformable: bool = False) -> HeadMaps:
+        """Head maps of one cloud (batch 1), without decoding (``defer_deformable``: see :meth:`head`)."""
         features, coords = self.voxelize(points)
         indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
-        return self.head(*self.neck(self.bev_map(features, indices, 1)))
+        return self.head(*self.neck(self.bev_map(features, indices, 1)), defer_deformable=defer_deformable)
 
     def _per_anchor(self, t: torch.Tensor, k: int) -> torch.Tensor:
         """``[1, A * k, H, W]`` -> ``[H * W * A, k]`` (anchor order: location-major, then anchor)."""
@@ -141,6 +146,7 @@ class SingleStageDetector(nn.Module):
         group, for a CenterPoint head), in anchor order."""
         if isinstance(maps, CenterMaps):
             return RawDetections(*decode_every_location(maps, **self._center_decoding()))
+        maps = maps.with_dense_boxes()
         scores, labels = self._scores(maps)
         bins = self.config.post.num_dir_bins
         boxes = self._boxes(self._per_anchor(maps.box, 7), self._per_anchor(maps.dir, bins), self.anchors)
@@ -149,9 +155,10 @@ class SingleStageDetector(nn.Module):
     def decode(self, maps: HeadMaps) -> RawDetections:
         """Head maps of batch 1 -> the top-K boxes whose final score passes the threshold, best first.
 
-        Only the selected anchors are decoded: their residuals and direction logits are gathered straight from
-        the ``[A * k, H, W]`` maps (channel ``a * k + j`` at location ``hw`` for anchor ``hw * A + a``), so no
-        map is re-laid out whole; the boxes are those of :meth:`decode_all` at the same anchors.
+        Only the selected anchors are decoded: their residuals and direction logits are read at their locations
+        (``HeadMaps.box_and_dir_at``: gathered from the maps, or a TADH's deferred deformable convolutions
+        sampled there alone), so no map is re-laid out whole; the boxes are those of :meth:`decode_all` at the
+        same anchors (bit for bit from dense maps; from deferred ones, up to the GEMM's float rounding).
 
         A CenterPoint head's peaks are decoded per class group (:func:`~.center_head.decode_heatmaps`), the groups
         concatenated in order."""
@@ -163,17 +170,16 @@ class SingleStageDetector(nn.Module):
         top_scores, top = torch.topk(scores, min(post.pre_nms_top_k, scores.shape[0]))
         keep = torch.nonzero(top_scores >= post.score_threshold).squeeze(1)  # a prefix: scores are sorted
         top = top.index_select(0, keep)
-        locations = maps.box.shape[-2] * maps.box.shape[-1]
+        locations = maps.cls_probs.shape[-2] * maps.cls_probs.shape[-1]
         per_location = self.anchors.shape[0] // locations
         location = top // per_location  # non-negative: plain integer division
         anchor = top - location * per_location
+        box_rows, dir_rows = maps.box_and_dir_at(location)  # [K, A * 7], [K, A * bins]
 
-        def gather(t: torch.Tensor, k: int) -> torch.Tensor:  # [1, A * k, H, W] -> [K, k] at the top anchors
-            channel = anchor[:, None] * k + torch.arange(k, device=t.device)  # [K, k]
-            flat_index = (channel * locations + location[:, None]).reshape(-1)
-            return t.reshape(-1).index_select(0, flat_index).reshape(-1, k)
+        def of_anchor(rows: torch.Tensor, k: int) -> torch.Tensor:  # [K, A * k] -> [K, k] of each one's anchor
+            return rows.gather(1, anchor[:, None] * k + torch.arange(k, device=rows.device))
 
-        boxes = self._boxes(gather(maps.box, 7), gather(maps.dir, post.num_dir_bins),
+        boxes = self._boxes(of_anchor(box_rows, 7), of_anchor(dir_rows, post.num_dir_bins),
                             self.anchors.index_select(0, top))
         return RawDetections(boxes, top_scores.index_select(0, keep), labels.index_select(0, top))
 
@@ -181,5 +187,5 @@ class SingleStageDetector(nn.Module):
         """points (Tensor[N, C]: x, y, z, reflectance (, timestamp)) -> boxes [M, 7], scores [M], labels [M].
 
         Decoded boxes before NMS, after the score threshold and top-K: exactly the ONNX graph's contract."""
-        detections = self.decode(self.maps_for_points(points))
+        detections = self.decode(self.maps_for_points(points, defer_deformable=True))
         return detections.boxes, detections.scores, detections.labels

@@ -12,9 +12,37 @@ from .config import TADHConfig
 from .layers import log_sigmoid
 from .ops.deform_conv import DeformConv2d
 
-__all__ = ["HeadMaps", "AnchorHeadSingle", "TADH"]
+__all__ = ["HeadMaps", "DeferredDeformation", "AnchorHeadSingle", "TADH"]
 
 _PRIOR = 0.01  # initial foreground probability (focal-loss prior, as OpenPCDet and RetinaNet)
+
+
+@dataclass
+class DeferredDeformation:
+    """TADH's two deformable convolutions (Algorithm 1's box and direction), their inputs computed and their
+    sampling left for later, so that decoding evaluates them only at the locations it decodes: on KITTI's
+    200 x 176 map that is a few hundred of 35,200 locations, and the dense sampling is the head's largest node.
+
+    Attributes:
+        box_input (Tensor[1, A * 7, H, W]): ``P_box``. dir_input (Tensor[1, A * bins, H, W]): ``P_dir``.
+        offsets (Tensor[1, 18, H, W]): ``D_box``, ``(dy, dx)`` of the 3 x 3 taps, driving both.
+        box_conv, dir_conv (DeformConv2d): the head's ``deform_box`` and ``deform_dir``.
+    """
+
+    box_input: torch.Tensor
+    dir_input: torch.Tensor
+    offsets: torch.Tensor
+    box_conv: DeformConv2d
+    dir_conv: DeformConv2d
+
+    def dense(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Box residuals ``[1, A * 7, H, W]`` and direction logits ``[1, A * bins, H, W]`` everywhere."""
+        return _float32(self.box_conv(self.box_input, self.offsets), self.dir_conv(self.dir_input, self.offsets))
+
+    def at(self, locations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same at the flat locations ``[K]`` only: ``[K, A * 7]`` and ``[K, A * bins]``."""
+        return _float32(self.box_conv.at(self.box_input, self.offsets, locations),
+                        self.dir_conv.at(self.dir_input, self.offsets, locations))
 
 
 @dataclass
@@ -23,15 +51,36 @@ class HeadMaps:
 
     Attributes:
         cls_probs (Tensor[B, A * C, H, W]): class probabilities in [0, 1].
-        box (Tensor[B, A * 7, H, W]): box residuals against the anchors.
-        dir (Tensor[B, A * bins, H, W]): direction-bin logits.
+        box (Tensor[B, A * 7, H, W] | None): box residuals against the anchors; None where ``deferred`` holds them.
+        dir (Tensor[B, A * bins, H, W] | None): direction-bin logits; None where ``deferred`` holds them.
         iou (Tensor[B, A, H, W] | None): predicted IoU in [-1, 1] scale (``2 * IoU - 1``), or None.
+        deferred (DeferredDeformation | None): box and direction still to be sampled (batch 1), from
+            ``TADH(..., defer_deformable=True)``.
     """
 
     cls_probs: torch.Tensor
-    box: torch.Tensor
-    dir: torch.Tensor
+    box: torch.Tensor | None
+    dir: torch.Tensor | None
     iou: torch.Tensor | None = None
+    deferred: DeferredDeformation | None = None
+
+    def __post_init__(self) -> None:
+        if (self.box is None or self.dir is None) and self.deferred is None:
+            raise ValueError("HeadMaps needs the box and direction maps, or a DeferredDeformation to compute them")
+
+    def with_dense_boxes(self) -> "HeadMaps":
+        """These maps with ``box`` and ``dir`` computed everywhere (itself when they are)."""
+        if self.box is not None and self.dir is not None:
+            return self
+        box, direction = self.deferred.dense()
+        return HeadMaps(self.cls_probs, box, direction, self.iou)
+
+    def box_and_dir_at(self, locations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Box residuals ``[K, A * 7]`` and direction logits ``[K, A * bins]`` of a batch of one at the flat
+        locations ``[K]`` (``row * W + column``), read from the maps or sampled only there."""
+        if self.box is None or self.dir is None:
+            return self.deferred.at(locations)
+        return tuple(t[0].reshape(t.shape[1], -1).index_select(1, locations).t() for t in (self.box, self.dir))
 
 
 def _float32(*maps: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -81,6 +130,8 @@ class TADH(nn.Module):
 
     Args:
         x (Tensor[B, C, H, W]): refined features. geometric (Tensor[B, C_g, H, W] | None): for height attention.
+        defer_deformable (bool): leave the two deformable convolutions to be sampled where decoding reads them
+            (``HeadMaps.deferred``, batch 1); the detector's ``predict`` does.
     """
 
     def __init__(self, config: TADHConfig, in_channels: int, num_anchors: int, num_classes: int,
@@ -123,7 +174,8 @@ class TADH(nn.Module):
                 deform.weight[torch.arange(channels), torch.arange(channels), 1, 1] = 1.0
                 deform.bias.zero_()
 
-    def forward(self, x: torch.Tensor, geometric: torch.Tensor | None = None) -> HeadMaps:
+    def forward(self, x: torch.Tensor, geometric: torch.Tensor | None = None, *,
+                defer_deformable: bool = False) -> HeadMaps:
         p_cls, p_box, p_dir, p_iou = _float32(self.conv_cls(x), self.conv_box(x), self.conv_dir_cls(x),
                                               self.conv_iou(x))
         stack = []
@@ -138,6 +190,8 @@ class TADH(nn.Module):
             dmap = dmap * (1 + torch.sigmoid(self.height_attention(geometric)))
         d_cls, d_box, d_iou = _float32(self.fc_cls(dmap), self.fc_box(dmap), self.fc_iou(dmap))
         cls_probs = torch.exp(0.5 * (log_sigmoid(p_cls) + log_sigmoid(d_cls)))
-        box, direction = _float32(self.deform_box(p_box, d_box), self.deform_dir(p_dir, d_box))
         iou = 0.5 * (d_iou + p_iou)
-        return HeadMaps(cls_probs, box, direction, iou)
+        deferred = DeferredDeformation(p_box, p_dir, d_box, self.deform_box, self.deform_dir)
+        if defer_deformable:
+            return HeadMaps(cls_probs, None, None, iou, deferred)
+        return HeadMaps(cls_probs, *deferred.dense(), iou)

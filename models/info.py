@@ -54,7 +54,7 @@ def stage_costs(model: SingleStageDetector, points: torch.Tensor) -> list[StageC
     indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
     bev, f_bb, t_bb = _count(lambda: model.bev_map(features, indices, 1))
     (neck, geometric), f_neck, t_neck = _count(lambda: model.neck(bev))
-    maps, f_head, t_head = _count(lambda: model.head(neck, geometric))
+    maps, f_head, t_head = _count(lambda: model.head(neck, geometric, defer_deformable=True))
     _, f_dec, t_dec = _count(lambda: model.decode(maps))
     measured = {"voxelize": (f_vox, t_vox), "sparse backbone": (f_bb, t_bb), "neck": (f_neck, t_neck),
                 "head": (f_head, t_head), "decode": (f_dec, t_dec)}

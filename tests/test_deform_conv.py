@@ -10,7 +10,7 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from tadp.models.ops.deform_conv import DeformConv2d, deform_conv2d
+from tadp.models.ops.deform_conv import DeformConv2d, deform_conv2d, deform_conv2d_at
 
 
 def bilinear(image: np.ndarray, y: float, x: float) -> float:
@@ -125,6 +125,46 @@ def test_matches_onnxruntime_deform_conv(case):
     args = make_case(1, **case)
     got = deform_conv2d(args[0], args[1], args[2], args[3], *args[4:7], mask=args[7])
     np.testing.assert_allclose(got.numpy(), onnxruntime_deform_conv(*args), atol=1e-4, rtol=0)
+
+
+def at_locations(dense: np.ndarray, locations: torch.Tensor) -> np.ndarray:
+    """``[1, Cout, Ho, Wo]`` -> ``[K, Cout]`` at the flat locations."""
+    return dense[0].reshape(dense.shape[1], -1)[:, locations.numpy()].T
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(f"{k}={v}" for k, v in c.items()))
+def test_at_locations_matches_definition_and_the_dense_op(case):
+    """Sampling only some outputs: the definition's values there, and the dense op's up to the GEMM's rounding.
+    Locations in any order, repeated, first and last included."""
+    x, offset, weight, bias, stride, padding, dilation, mask = make_case(4, batch=1, **case)
+    out_h, out_w = offset.shape[-2:]
+    locations = torch.tensor([out_h * out_w - 1, 0, 7 % (out_h * out_w), 0, (out_h * out_w) // 2])
+    got = deform_conv2d_at(x, offset, weight, locations, bias, stride, padding, dilation, mask)
+    assert got.shape == (len(locations), weight.shape[0]) and got.dtype == torch.float32
+    expected = at_locations(expected_fn(x, offset, weight, bias, stride, padding, dilation, mask), locations)
+    np.testing.assert_allclose(got.numpy(), expected, atol=1e-4, rtol=0)
+    dense = deform_conv2d(x, offset, weight, bias, stride, padding, dilation, mask).numpy()
+    np.testing.assert_allclose(got.numpy(), at_locations(dense, locations), atol=2e-6, rtol=1e-6)
+
+
+def test_at_locations_float64_gradients_empty_and_errors():
+    x, offset, weight, bias, stride, padding, dilation, mask = make_case(5, "fractional", batch=1, channels=2,
+                                                                          height=4, width=4, out_channels=2)
+    offset = offset.double() + 0.25  # off the kinks of bilinear interpolation
+    inputs = [t.double().requires_grad_() for t in (x, offset, weight, bias, mask)]
+    locations = torch.tensor([3, 9, 3, 15])
+
+    def fn(x, offset, weight, bias, mask):
+        return deform_conv2d_at(x, offset, weight, locations, bias, stride, padding, dilation, mask)
+
+    assert fn(*inputs).dtype == torch.float64
+    assert torch.autograd.gradcheck(fn, inputs, atol=1e-6)
+    module = DeformConv2d(2, 2, 3, padding=1)
+    assert module.at(x, offset.float(), torch.zeros(0, dtype=torch.int64)).shape == (0, 2)
+    with pytest.raises(ValueError, match="batch of one"):
+        module.at(x.repeat(2, 1, 1, 1), offset.float().repeat(2, 1, 1, 1), locations)
+    with pytest.raises(ValueError, match="offset must be"):
+        module.at(x, offset.float()[:, :17], locations)
 
 
 def test_zero_offsets_are_plain_convolution():

@@ -69,7 +69,7 @@ def test_eval_is_deterministic(models, kitti_dir, name):
         a = models[name].maps_for_points(points)
         b = models[name].maps_for_points(points)
     for x, y in zip(a.__dict__.values(), b.__dict__.values()):
-        assert torch.equal(x, y)
+        assert (x is None and y is None) or torch.equal(x, y)
 
 
 def test_decode_finds_planted_detections():
@@ -95,6 +95,31 @@ def test_decode_finds_planted_detections():
     # anchor with bin 1 heads 3pi/2, the yaw-0 anchor with bin 0 heads pi.
     assert det.boxes[0, 6].item() == pytest.approx(math.pi / 2 + math.pi, abs=1e-5)
     assert det.boxes[1, 6].item() == pytest.approx(math.pi, abs=1e-5)
+
+
+def test_predict_samples_the_deformable_convs_only_where_it_decodes(kitti_dir):
+    """predict() leaves TADH's deformable box and direction convolutions to the decoded anchors; its detections
+    must be those decoded from the dense maps: the same anchors, scores and labels, the boxes up to float
+    rounding. Class biases raised so that the whole top-K passes the threshold, deformable weights and offsets
+    randomised so that no tap is the identity."""
+    torch.manual_seed(0)
+    model = build_model("tiny")
+    head = model.dense_head
+    with torch.no_grad():
+        head.conv_cls.bias += 8.0
+        head.fc_cls.bias += 8.0
+        for conv in (head.fc_box, head.deform_box, head.deform_dir):
+            conv.weight.normal_(0, 0.3)
+    points = torch.from_numpy(load_frame(kitti_dir, "000008"))
+    with torch.no_grad():
+        maps = model.maps_for_points(points, defer_deformable=True)
+        assert maps.box is None and maps.dir is None and maps.deferred is not None
+        boxes, scores, labels = model.predict(points)
+        dense = model.decode(model.maps_for_points(points))
+    assert len(scores) == model.config.post.pre_nms_top_k
+    torch.testing.assert_close(scores, dense.scores, rtol=0, atol=0)
+    torch.testing.assert_close(labels, dense.labels, rtol=0, atol=0)
+    torch.testing.assert_close(boxes, dense.boxes, rtol=1e-5, atol=1e-5)
 
 
 def test_every_parameter_gets_a_gradient(kitti_dir):

@@ -184,6 +184,35 @@ def test_deform_conv_exports_with_dynamic_size(tmp_path):
         assert np.abs(got - expected).max() <= 1e-4
 
 
+class DeformAt(Deform):
+    """The same deformable convolution sampled only at the locations given (``DeformConv2d.at``)."""
+
+    def forward(self, x, locations):
+        raw = self.offsets(x)
+        offset, mask = raw[:, :18], torch.sigmoid(raw[:, 18:])
+        return self.dcn.at(x, 3.0 * offset, locations, mask)
+
+
+def test_deform_conv_at_locations_exports_with_dynamic_count(tmp_path):
+    """Exported with 5 locations on a 20 x 24 map, run on other maps with 0, 1 and 3,000 locations: the dense
+    module's outputs at those locations."""
+    torch.manual_seed(0)
+    module = DeformAt().eval()
+    h, w = torch.export.Dim("height", min=2, max=512), torch.export.Dim("width", min=2, max=512)
+    session = export(module, (torch.randn(1, 8, 20, 24), torch.tensor([0, 5, 479, 5, 100])),
+                     ({2: h, 3: w}, {0: torch.export.Dim("count")}), str(tmp_path / "dcn_at.onnx"), ["x", "locations"])
+    rng = np.random.default_rng(0)
+    for shape, count in [((1, 8, 33, 17), 0), ((1, 8, 33, 17), 1), ((1, 8, 200, 176), 3000)]:
+        x = torch.randn(shape)
+        locations = torch.from_numpy(rng.integers(0, shape[2] * shape[3], count))
+        with torch.no_grad():
+            dense = Deform.forward(module, x)
+        expected = dense[0].reshape(dense.shape[1], -1)[:, locations].T.numpy()
+        got = session.run(None, {"x": x.numpy(), "locations": locations.numpy()})[0]
+        assert got.shape == (count, 6)
+        assert count == 0 or np.abs(got - expected).max() <= 1e-4
+
+
 class GeometricMeanProbability(torch.nn.Module):
     """TADH's class probability from its two logits, ``sqrt(sigmoid(p) * sigmoid(d))``, in log space."""
 
