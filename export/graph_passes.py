@@ -1,4 +1,5 @@
-"""Rewrites of the exported ONNX graph that change no value it computes, only what onnxruntime spends on it."""
+"""Rewrites of the exported ONNX graph that change what onnxruntime spends on it, not what it computes: each
+gives the same values, or (:func:`fold_scales_into_matmul_weights`) the same up to float rounding."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-__all__ = ["uniform_initializers_to_ops", "drop_index_casts", "squeeze_nonzero_directly"]
+__all__ = ["uniform_initializers_to_ops", "drop_index_casts", "squeeze_nonzero_directly",
+           "fold_scales_into_matmul_weights"]
 
 # Operators whose second input is an index tensor that ONNX allows to be int32 or int64.
 _INT32_INDEX_OPS = {"Gather", "GatherElements", "ScatterElements"}
@@ -138,4 +140,53 @@ def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
         graph.node.remove(node)
     if removed and axis_zero not in constants:
         graph.initializer.append(numpy_helper.from_array(np.array([0], dtype=np.int64), axis_zero))
+    return len(removed)
+
+
+def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:
+    """Rewrite ``Mul(MatMul(x, W), s)``, with ``W [K, C]`` and ``s [C]`` (or ``[1, C]``) both constant, as
+    ``MatMul(x, W * s)``. Returns how many Muls were removed.
+
+    Every sparse convolution's GEMM is followed by its BatchNorm's scale and shift (``batch_norm_rows``), and
+    onnxruntime fuses neither into a MatMul: the Mul is one more pass over the ``[M, C]`` output (2 ms per frame
+    in the shipped preset's sparse backbone). ``(x @ W) * s`` and ``x @ (W * s)`` differ by float rounding only.
+    A MatMul whose output anything else reads is left alone; a weight that other nodes read too is copied, not
+    changed."""
+    graph = model.graph
+    initializers = {init.name: init for init in graph.initializer}
+    outputs = {o.name for o in graph.output}
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    producer = {name: node for node in graph.node for name in node.output}
+    removed, replaced = [], set()
+    for node in graph.node:
+        if node.op_type != "Mul":
+            continue
+        for position in (0, 1):
+            matmul = producer.get(node.input[position])
+            scale = initializers.get(node.input[1 - position])
+            if matmul is None or matmul.op_type != "MatMul" or scale is None or matmul.input[1] not in initializers:
+                continue
+            weight = numpy_helper.to_array(initializers[matmul.input[1]])
+            factor = numpy_helper.to_array(scale)
+            if (weight.ndim != 2 or weight.dtype != np.float32 or factor.dtype != np.float32
+                    or factor.shape not in ((weight.shape[1],), (1, weight.shape[1]))):
+                continue
+            if matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+                continue
+            name = f"{matmul.input[1]}__scaled_by_{scale.name}"
+            graph.initializer.append(numpy_helper.from_array(weight * factor.reshape(-1), name))
+            replaced.update((matmul.input[1], scale.name))
+            matmul.input[1] = name
+            matmul.output[0] = node.output[0]
+            removed.append(node)
+            break
+    for node in removed:
+        graph.node.remove(node)
+    used = {name for node in graph.node for name in node.input}
+    unused = [init for init in graph.initializer if init.name in replaced and init.name not in used]
+    for init in unused:
+        graph.initializer.remove(init)
     return len(removed)

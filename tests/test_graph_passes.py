@@ -1,4 +1,5 @@
-"""The exporter's graph rewrites (``tadp.export.graph_passes``): each changes nodes, never values.
+"""The exporter's graph rewrites (``tadp.export.graph_passes``): each changes nodes, not values (the scale fold:
+not beyond float rounding).
 
 Each pass runs on a graph as ``torch.onnx.export`` writes it, and onnxruntime's outputs before and after it are
 compared on several inputs, empty ones included."""
@@ -10,7 +11,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from tadp.export.graph_passes import squeeze_nonzero_directly
+from tadp.export.graph_passes import fold_scales_into_matmul_weights, squeeze_nonzero_directly
 
 
 def exported(module: torch.nn.Module, example: torch.Tensor) -> onnx.ModelProto:
@@ -84,3 +85,58 @@ def test_no_nonzero_transpose_is_left_in_the_exported_detector(shipped_onnx):
         transposed = [node for node in model.graph.node if node.op_type == "Transpose"
                       and node.input[0] in producer and producer[node.input[0]].op_type == "NonZero"]
         assert op_count(model, "NonZero") >= 8 and not transposed
+
+
+class GemmThenAffine(torch.nn.Module):
+    """A sparse conv's arithmetic as ``gather_gemm`` and ``batch_norm_rows`` export it: MatMul by a constant
+    kernel, then a per-channel scale and shift; a second MatMul whose product is also an output."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.kernel = torch.nn.Parameter(torch.randn(12, 5, generator=g))
+        self.scale = torch.nn.Parameter(torch.rand(5, generator=g) + 0.5)
+        self.shift = torch.nn.Parameter(torch.randn(5, generator=g))
+        self.other = torch.nn.Parameter(torch.randn(12, 5, generator=g))
+
+    def forward(self, rows):
+        product = rows @ self.other
+        return torch.relu(rows @ self.kernel * self.scale + self.shift), product, product * self.scale
+
+
+def test_fold_scales_into_matmul_weights_removes_the_mul_within_float_rounding():
+    module = GemmThenAffine().eval()
+    model = exported(module, torch.randn(7, 12))
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    muls = op_count(model, "Mul")
+    assert fold_scales_into_matmul_weights(model) == 1  # the second product is read twice: left alone
+    onnx.checker.check_model(model, full_check=True)
+    assert op_count(model, "Mul") == muls - 1 and op_count(model, "MatMul") == 2
+    kernels = {init.name: onnx.numpy_helper.to_array(init) for init in model.graph.initializer}
+    folded = [kernels[n.input[1]] for n in model.graph.node if n.op_type == "MatMul" and "__scaled_by_" in n.input[1]]
+    assert len(folded) == 1
+    np.testing.assert_array_equal(folded[0], (module.kernel * module.scale).detach().numpy())
+    rng = np.random.default_rng(1)
+    for x in (rng.standard_normal((50, 12)).astype(np.float32), np.zeros((0, 12), np.float32)):
+        expected, got = run(before, x), run(model, x)
+        for g, e in zip(got, expected):
+            assert g.shape == e.shape
+            np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(got[1], expected[1])
+    assert fold_scales_into_matmul_weights(model) == 0  # nothing left to rewrite
+
+
+def test_every_sparse_gemm_of_the_exported_detector_has_its_scale_folded(shipped_onnx):
+    """In the shipped file no MatMul by a constant kernel is followed by a Mul: onnxruntime then fuses each
+    sparse GEMM with its BatchNorm shift and ReLU (FusedGemm)."""
+    path, _ = shipped_onnx
+    model = onnx.load(path, load_external_data=False)
+    constants = {init.name for init in model.graph.initializer}
+    readers: dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    gemms = [node for node in model.graph.node if node.op_type == "MatMul" and node.input[1] in constants]
+    assert len(gemms) >= 12
+    assert not [g.name for g in gemms if any(r.op_type == "Mul" for r in readers.get(g.output[0], []))]
