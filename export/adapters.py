@@ -9,6 +9,7 @@ from torch import nn
 
 from tadp.core.stages import STAGE_OUTPUTS
 from tadp.models import SingleStageDetector
+from tadp.models.heads import HeadMaps
 
 __all__ = ["PredictAdapter", "StagesAdapter"]
 
@@ -44,7 +45,7 @@ class StagesAdapter(nn.Module):
         # decoded anchors only), the stage tensors from the same maps made dense.
         deferred = model.head(neck, geometric, defer_deformable=True)
         detections = model.decode(deferred)
-        maps = deferred.with_dense_boxes()
+        maps = deferred.with_dense_boxes() if isinstance(deferred, HeadMaps) else deferred  # CenterMaps defer nothing
         every = model.decode_all(maps)
         iou = maps.iou if maps.iou is not None else maps.cls_probs.new_zeros(0)
         by_name = {"voxel_features": features, "voxel_coords": coords, "bev_map": bev, "neck_features": neck,

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+from onnx import TensorProto
 
 from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
@@ -93,16 +94,22 @@ def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = Tr
         for name in node.input:
             consumers.setdefault(name, []).append(node)
     arithmetic = [n for n in model.graph.node if n.op_type in QUANTIZED_OPS]
+    # Values flow on through float tensors only: the scores' top-K picks the locations where TADH's deformable
+    # convolutions are sampled (``HeadMaps.deferred``), but those are indices, not arithmetic on the scores.
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=False).graph
+    integer = {v.name for v in (*inferred.value_info, *inferred.output)
+               if v.type.tensor_type.elem_type not in (0, TensorProto.FLOAT, TensorProto.FLOAT16, TensorProto.BFLOAT16,
+                                                        TensorProto.DOUBLE)}
 
     def reaches_arithmetic(node) -> bool:
-        frontier, seen = list(node.output), set()
+        frontier, seen = [name for name in node.output if name not in integer], set()
         while frontier:
             for user in consumers.get(frontier.pop(), []):
                 if user.op_type in QUANTIZED_OPS:
                     return True
                 if id(user) not in seen:
                     seen.add(id(user))
-                    frontier.extend(user.output)
+                    frontier.extend(name for name in user.output if name not in integer)
         return False
 
     kept = []
