@@ -9,9 +9,13 @@ __all__ = ["to_markdown"]
 
 def to_markdown(report: dict) -> str:
     peak = report["gemm_peak_gflops"]
-    lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}); preset "
+    both = report.get("gemm_peak_measurements_gflops")
+    measured = f" (the better of {both[0]:.0f} before and {both[1]:.0f} after the timings)" if both else ""
+    isa = ", ".join(report["machine"].get("isa", [])) or "none of those listed"
+    lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}; {isa}); preset "
              f"`{report['preset']}`; {report['threads']} threads for every contender (spconv: 1); medians of "
-             f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s.",
+             f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s"
+             f"{measured}.",
              "", "| cloud | points | voxels | onnxruntime ms | PyTorch eager ms | speed-up | NMS ms | "
                  "spconv backbone (1 thr) ms | our backbone, torch (1 thr) ms |",
              "|---|---|---|---|---|---|---|---|---|"]

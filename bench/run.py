@@ -39,6 +39,29 @@ from .timing import median_ms
 __all__ = ["run_benchmark", "to_markdown", "median_ms"]
 
 
+# The instruction sets that set this machine's float32, bf16 and int8 speeds (the benchmark's hosts have differed
+# in exactly these between sessions).
+_ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
+
+
+def machine_description() -> dict:
+    """CPU model, core count, Python, and which of :data:`_ISA_FLAGS` the CPU has (from ``/proc/cpuinfo``
+    where there is one)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version(),
+            "isa": [f for f in _ISA_FLAGS if f in flags]}
+
+
 def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndarray], threads: int = 2,
                   repeat: int = 5, quick: bool = False, service_requests: int = 10, runtimes: bool = True) -> dict:
     import torch
@@ -51,10 +74,9 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
     torch.set_num_threads(threads)
     model = build_model(preset, checkpoint)
     report: dict = {"preset": preset, "checkpoint": checkpoint, "threads": threads, "repeat": repeat,
-                    "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                                "python": platform.python_version()},
+                    "machine": machine_description(),
                     "command": "tadp bench" + (" --quick" if quick else "")}
-    report["gemm_peak_gflops"] = gemm_peak(threads)
+    peak_before = gemm_peak(threads)
     first = next(iter(frames))
     frame_points = frames[first]
     # Scaling clouds: the largest frame cropped to growing radii.
@@ -117,4 +139,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
                      for points in frames.values() for share in (1.0, 0.5, 0.1)]
             report["service"] = serve_and_load(production, frame_points, threads, service_requests, mixed,
                                                mixed_rounds=1 if quick else 3)
+    # Measured before and after the model's timings: the higher is the machine's peak in this run.
+    report["gemm_peak_measurements_gflops"] = [peak_before, gemm_peak(threads)]
+    report["gemm_peak_gflops"] = max(report["gemm_peak_measurements_gflops"])
     return report

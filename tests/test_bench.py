@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from tadp.bench.run import run_benchmark, to_markdown
@@ -12,7 +14,10 @@ from support import load_frame
 def test_quick_benchmark(kitti_dir):
     frames = {"KITTI 000008": load_frame(kitti_dir, "000008")}
     report = run_benchmark("tiny", None, frames, threads=1, repeat=1, quick=True, service_requests=2)
-    assert report["gemm_peak_gflops"] > 1
+    assert report["gemm_peak_gflops"] == max(report["gemm_peak_measurements_gflops"]) > 1
+    flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").exists() else []
+    assert report["machine"]["isa"] == [f for f in report["machine"]["isa"] if f in flags]  # read, not assumed
+    assert report["machine"]["cpu"] in to_markdown(report)
     row = report["clouds"]["KITTI 000008"]
     assert row["points"] == 17238 and row["voxels"] > 1000  # tiny: 51.2 x 51.2 m at 0.2 m voxels
     assert row["onnx_ms"] > 0 and row["eager_ms"] > 0 and row["nms_ms"] >= 0
