@@ -86,6 +86,16 @@ def _constant_values(model: onnx.ModelProto) -> dict[str, np.ndarray]:
     return values
 
 
+def _readers_and_producers(graph: onnx.GraphProto) -> tuple[dict[str, list[onnx.NodeProto]],
+                                                             dict[str, onnx.NodeProto]]:
+    """The nodes that read each tensor, and the node that writes it."""
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    return readers, {name: node for node in graph.node for name in node.output}
+
+
 def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
     """Rewrite ``NonZero -> Transpose(perm=[1, 0]) -> Squeeze(axes=[1])``, the exporter's form of
     ``torch.nonzero(x).squeeze(1)`` for a 1-D ``x``, as ``NonZero -> Squeeze(axes=[0])``. Returns how many
@@ -100,11 +110,7 @@ def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
     graph = model.graph
     constants = _constant_values(model)
     outputs = {o.name for o in graph.output}
-    readers: dict[str, list[onnx.NodeProto]] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    producer = {name: node for node in graph.node for name in node.output}
+    readers, producer = _readers_and_producers(graph)
 
     def attribute(node, name, default=None):
         return next((helper.get_attribute_value(a) for a in node.attribute if a.name == name), default)
@@ -155,11 +161,7 @@ def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:
     graph = model.graph
     initializers = {init.name: init for init in graph.initializer}
     outputs = {o.name for o in graph.output}
-    readers: dict[str, list[onnx.NodeProto]] = {}
-    for node in graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    producer = {name: node for node in graph.node for name in node.output}
+    readers, producer = _readers_and_producers(graph)
     removed, replaced = [], set()
     for node in graph.node:
         if node.op_type != "Mul":
