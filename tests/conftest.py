@@ -34,20 +34,31 @@ def kitti_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def shipped_onnx(tmp_path_factory):
-    """The default preset exported once per session, with the shipped checkpoint when it is in the checkout."""
+def shipped_onnx(tmp_path_factory, worker_id):
+    """The default preset exported once per test run, with the shipped checkpoint when it is in the checkout.
+
+    Under pytest-xdist every worker asks for it; the first exports it into the run's shared temporary folder and
+    the others wait on the lock and read the same file (pytest-xdist's recipe for a session fixture built once)."""
+    from filelock import FileLock
+
     from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
 
     root = Path(__file__).resolve().parents[1]
     checkpoint = root / "checkpoints" / "tadp_lite_kitti_car.safetensors"
     checkpoint = checkpoint if checkpoint.exists() else None
-    rng = np.random.default_rng(0)
-    points = rng.uniform([0, -40, -3, 0], [70, 40, 1, 1], (20000, 4)).astype(np.float32)
-    path = tmp_path_factory.mktemp("shipped") / "tadp_lite_kitti_car.onnx"
-    # The unsimplified copy beside it is what the benchmark profiles (tests/test_export.py holds them equal).
-    export_onnx(build_model("tadp_lite_kitti_car", checkpoint), path, points, checkpoint=checkpoint,
-                unsimplified_copy=path.with_suffix(".unsimplified.onnx"))
+    shared = tmp_path_factory.getbasetemp() if worker_id == "master" else tmp_path_factory.getbasetemp().parent
+    path = shared / "shipped" / "tadp_lite_kitti_car.onnx"
+    with FileLock(str(shared / "shipped.lock")):
+        if not path.exists():
+            rng = np.random.default_rng(0)
+            points = rng.uniform([0, -40, -3, 0], [70, 40, 1, 1], (20000, 4)).astype(np.float32)
+            # Written under another name and renamed last, so a file at ``path`` is always a whole export.
+            partial = path.with_name("partial.onnx")
+            # The unsimplified copy beside it is what the benchmark profiles (tests/test_export.py holds them equal).
+            export_onnx(build_model("tadp_lite_kitti_car", checkpoint), partial, points, checkpoint=checkpoint,
+                        unsimplified_copy=path.with_suffix(".unsimplified.onnx"))
+            partial.rename(path)
     return path, checkpoint
 
 
