@@ -6,8 +6,10 @@ op and slow onnxruntime down in the same process."""
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
+import statistics
 import tempfile
 from pathlib import Path
 
@@ -16,7 +18,7 @@ from tadp.runtime.session import create_session
 
 from .timing import median_ms
 
-__all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes"]
+__all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times"]
 
 
 def stage_of_file_nodes(original) -> tuple[dict[str, str], dict[str, str]]:
@@ -99,19 +101,34 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
         profile = Path(s.end_profiling())
         events = json.loads(profile.read_text())
         profile.unlink()
-        # The first run is a warm-up (first allocations, kernel set-up): only the nodes of the runs after it count.
-        runs = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
-        timed_from = runs[1] if len(runs) > 1 else 0
-        totals, unattributed = dict.fromkeys(STAGE_NAMES, 0.0), 0.0
-        for event in events:
-            if (event.get("cat") == "Node" and event["name"].endswith("_kernel_time")
-                    and event["ts"] >= timed_from):
-                stage = stage_of_node.get(event["name"][: -len("_kernel_time")])
-                if stage is None:
-                    unattributed += event["dur"] / 1e3
-                else:
-                    totals[stage] += event["dur"] / 1e3
-        timed_runs = max(len(runs) - 1, 1)
-        out["stage_ms"][name] = {k: v / timed_runs for k, v in totals.items()}
-        out["unattributed_ms"][name] = unattributed / timed_runs
+        out["stage_ms"][name], out["unattributed_ms"][name] = stage_times(events, stage_of_node)
     return out
+
+
+def stage_times(events: list[dict], stage_of_node: dict[str, str]) -> tuple[dict[str, float], float]:
+    """Per-stage milliseconds of one profiled session from onnxruntime's trace ``events``: each node's kernel
+    time summed per stage within each run, then the median over the runs. The first run is a warm-up (first
+    allocations, kernel set-up) and does not count; with one run only, that run counts.
+
+    The median, not the mean, because this machine has slow spells of seconds: one run caught in one would
+    otherwise move every stage it touched by a third of its slowdown (at ``--repeat 3``).
+
+    Returns:
+        stage_ms: ``{stage: ms}`` over :data:`STAGE_NAMES`.
+        unattributed_ms: the median time of the nodes :func:`stage_of_optimized_nodes` could not place.
+    """
+    starts = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
+    timed = starts[1:] if len(starts) > 1 else starts[:1] or [0]
+    per_run = [dict.fromkeys(STAGE_NAMES, 0.0) for _ in timed]
+    unattributed = [0.0 for _ in timed]
+    for event in events:
+        if event.get("cat") != "Node" or not event["name"].endswith("_kernel_time") or event["ts"] < timed[0]:
+            continue
+        run = bisect.bisect_right(timed, event["ts"]) - 1
+        stage = stage_of_node.get(event["name"][: -len("_kernel_time")])
+        if stage is None:
+            unattributed[run] += event["dur"] / 1e3
+        else:
+            per_run[run][stage] += event["dur"] / 1e3
+    stage_ms = {stage: statistics.median(run[stage] for run in per_run) for stage in STAGE_NAMES}
+    return stage_ms, statistics.median(unattributed)

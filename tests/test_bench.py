@@ -104,3 +104,27 @@ def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
     assert set(results) == {"plain"} and set(results["plain"]) == {"1", "4"}
     for row in results["plain"].values():
         assert row["requests_per_s"] > 0 and 0 < row["p50_ms"] < 60_000
+
+
+def test_stage_times_are_the_median_run_without_the_warm_up():
+    """Each stage's time is its median over the timed runs: the warm-up run does not count, and one run caught in
+    a slow spell does not move the result (the mean would: 10 -> 40 ms here)."""
+    from tadp.bench.profile import stage_times
+
+    def run(start: float) -> dict:
+        return {"cat": "Session", "name": "model_run", "ts": start, "dur": 90}
+
+    def node(name: str, start: float, ms: float) -> dict:
+        return {"cat": "Node", "name": f"{name}_kernel_time", "ts": start, "dur": ms * 1e3}
+
+    stage_of_node = {"scatter": "voxelize", "gemm_a": "sparse backbone", "gemm_b": "sparse backbone"}
+    events = [run(0), node("scatter", 1, 500.0), node("gemm_a", 2, 500.0)]  # the warm-up
+    for start, voxelize, gemm in ((100, 2.0, 10.0), (200, 3.0, 100.0), (300, 4.0, 10.0)):  # run 2 in a slow spell
+        events += [run(start), node("scatter", start + 1, voxelize), node("gemm_a", start + 2, gemm / 2),
+                   node("gemm_b", start + 3, gemm / 2), node("renamed", start + 4, 1.0)]
+    stage_ms, unattributed = stage_times(events, stage_of_node)
+    assert stage_ms["voxelize"] == 3.0 and stage_ms["sparse backbone"] == 10.0 and unattributed == 1.0
+    assert set(stage_ms) == set(STAGES) and stage_ms["neck"] == 0.0
+    # One run only (no warm-up to drop): that run counts.
+    stage_ms, _ = stage_times(events[:3], stage_of_node)
+    assert stage_ms["voxelize"] == 500.0
