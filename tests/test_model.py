@@ -12,6 +12,9 @@ from openpcdet_layouts import second_state_dict
 from support import FRAMES, load_frame
 
 PRESET_NAMES = ["tiny", "second_kitti_car", "second_tadh_kitti_car", "tadp_kitti_car"]
+# The small preset runs every real frame; the full-size ones (2-4 s per frame in eager) the three regimes of them:
+# the camera's field of view, a full sweep under the voxel cap, and one at the cap (40,000 voxels).
+REGIME_FRAMES = ("000008", "000002", "000005")
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +39,7 @@ def test_stage_shapes_on_real_frames(models, kitti_dir, name):
     h, w = config.bev_shape
     anchors_per_cell = sum(len(a.rotations) for a in config.anchors)
     with torch.no_grad():
-        for frame in FRAMES:
+        for frame in FRAMES if name == "tiny" else REGIME_FRAMES:
             points = torch.from_numpy(load_frame(kitti_dir, frame))
             features, coords = model.voxelize(points)
             assert features.shape[1] == 4 and coords.shape == (len(features), 3)
