@@ -1,4 +1,4 @@
-"""Shared fixtures: the real KITTI frames (``TADP_KITTI_DIR``) and the shipped model exported once per session.
+"""Shared fixtures: the real KITTI frames (``TADP_KITTI_DIR``) and the shipped model exported once per test run.
 Helpers that tests import live in ``support.py``."""
 
 from __future__ import annotations
