@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+from .timing import best_ms
 
 __all__ = ["gemm_peak"]
 
@@ -16,11 +16,4 @@ def gemm_peak(threads: int, repeat: int = 10) -> float:
 
     torch.set_num_threads(threads)
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    for _ in range(2):
-        a @ b
-    best = float("inf")
-    for _ in range(repeat):
-        start = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - start)
-    return 2 * 2048 ** 3 / best / 1e9
+    return 2 * 2048 ** 3 / (best_ms(lambda: a @ b, repeat, warmup=2) / 1e3) / 1e9
