@@ -8,7 +8,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 __all__ = ["uniform_initializers_to_ops", "drop_index_casts", "squeeze_nonzero_directly",
-           "fold_scales_into_matmul_weights"]
+           "fold_constant_reshapes", "fold_scales_into_matmul_weights"]
 
 # Operators whose second input is an index tensor that ONNX allows to be int32 or int64.
 _INT32_INDEX_OPS = {"Gather", "GatherElements", "ScatterElements"}
@@ -147,6 +147,46 @@ def squeeze_nonzero_directly(model: onnx.ModelProto) -> int:
     if removed and axis_zero not in constants:
         graph.initializer.append(numpy_helper.from_array(np.array([0], dtype=np.int64), axis_zero))
     return len(removed)
+
+
+def _reshaped(values: np.ndarray, shape: np.ndarray, allowzero: int) -> np.ndarray:
+    """``values`` reshaped as ONNX's Reshape does: a 0 copies the input's dimension unless ``allowzero``."""
+    target = [int(d) for d in shape]
+    if not allowzero:
+        target = [values.shape[i] if d == 0 else d for i, d in enumerate(target)]
+    return values.reshape(target)
+
+
+def fold_constant_reshapes(model: onnx.ModelProto) -> int:
+    """Replace every Reshape of a constant by a constant shape with its result, an initializer. Returns how many
+    were replaced.
+
+    The exporter's own constant folding stops at 8,192 input elements, so the unsimplified graph computes every
+    larger sparse-conv kernel (``weight.permute(...).reshape(K * Cin, Cout)``: 27,648 elements at 32 channels)
+    on every run; onnxsim folds it in the shipped file. With a computed kernel the scale fold cannot apply and
+    onnxruntime runs MatMul, Mul and Add where the shipped file runs one FusedGemm: the benchmark, which
+    profiles the unsimplified copy, would time and name other nodes than the file it ships. Run before
+    :func:`fold_scales_into_matmul_weights`, which needs the kernel as a constant."""
+    graph = model.graph
+    initializers = {init.name: init for init in graph.initializer}
+    constants = _constant_values(model)
+    outputs = {o.name for o in graph.output}
+    folded = []
+    for node in graph.node:
+        if (node.op_type != "Reshape" or node.input[0] not in initializers or node.input[1] not in constants
+                or node.output[0] in outputs):
+            continue
+        allowzero = next((a.i for a in node.attribute if a.name == "allowzero"), 0)
+        values = _reshaped(numpy_helper.to_array(initializers[node.input[0]]), constants[node.input[1]], allowzero)
+        graph.initializer.append(numpy_helper.from_array(values, node.output[0]))
+        folded.append(node)
+    for node in folded:
+        graph.node.remove(node)
+    sources = {name for node in folded for name in node.input}
+    used = {name for node in graph.node for name in node.input} | outputs
+    for init in [init for init in graph.initializer if init.name in sources and init.name not in used]:
+        graph.initializer.remove(init)
+    return len(folded)
 
 
 def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:

@@ -22,8 +22,8 @@ from tadp.models.build import describe_weights
 from tadp.runtime.contract import OUTPUTS
 
 from .adapters import PredictAdapter, StagesAdapter
-from .graph_passes import (drop_index_casts, fold_scales_into_matmul_weights, squeeze_nonzero_directly,
-                           uniform_initializers_to_ops)
+from .graph_passes import (drop_index_casts, fold_constant_reshapes, fold_scales_into_matmul_weights,
+                           squeeze_nonzero_directly, uniform_initializers_to_ops)
 
 __all__ = ["ExportReport", "ExportError", "export_onnx", "file_sha256", "save_checked", "STANDARD_DOMAINS",
            "OPSET"]
@@ -211,11 +211,13 @@ def export_onnx(model: SingleStageDetector, path: str | Path, example_points: np
 
 def _finish(onnx_model: onnx.ModelProto, path: Path, metadata: dict[str, str]) -> None:
     """What every exported graph gets after the trace (and the simplifier): large constant tables as ops, no
-    Casts between index types, no Transpose between NonZero and its Squeeze, the sparse GEMMs' BatchNorm scales
-    in their weights, the contract's axis names, the standard-domain check, metadata; then saved and checked."""
+    Casts between index types, no Transpose between NonZero and its Squeeze, constant kernels reshaped ahead of
+    time, the sparse GEMMs' BatchNorm scales in their weights, the contract's axis names, the standard-domain
+    check, metadata; then saved and checked."""
     uniform_initializers_to_ops(onnx_model)
     drop_index_casts(onnx_model)
     squeeze_nonzero_directly(onnx_model)
+    fold_constant_reshapes(onnx_model)
     fold_scales_into_matmul_weights(onnx_model)
     # Name the dynamic output axes as the contract does (the exporter's are generated).
     for output in onnx_model.graph.output[:len(OUTPUTS)]:

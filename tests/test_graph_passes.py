@@ -9,9 +9,12 @@ from __future__ import annotations
 import numpy as np
 import onnx
 import onnxruntime as ort
+import pytest
 import torch
+from onnx import TensorProto, helper, numpy_helper
 
-from tadp.export.graph_passes import fold_scales_into_matmul_weights, squeeze_nonzero_directly
+from tadp.export.graph_passes import (fold_constant_reshapes, fold_scales_into_matmul_weights,
+                                     squeeze_nonzero_directly)
 
 
 def exported(module: torch.nn.Module, example: torch.Tensor) -> onnx.ModelProto:
@@ -127,16 +130,84 @@ def test_fold_scales_into_matmul_weights_removes_the_mul_within_float_rounding()
     assert fold_scales_into_matmul_weights(model) == 0  # nothing left to rewrite
 
 
+class SparseKernelGemm(torch.nn.Module):
+    """``gather_gemm``'s arithmetic with a kernel above the exporter's folding limit (8,192 elements): the
+    spconv-layout weight ``[Cout, 3, 3, 3, Cin]`` permuted and reshaped to ``[27 * Cin, Cout]`` in the graph,
+    then the BatchNorm scale; and a Reshape of the input, which no pass may fold."""
+
+    def __init__(self, cin=32, cout=16):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.weight = torch.nn.Parameter(torch.randn(cout, 3, 3, 3, cin, generator=g))
+        self.scale = torch.nn.Parameter(torch.rand(cout, generator=g) + 0.5)
+
+    def forward(self, rows):
+        kernel = self.weight.permute(1, 2, 3, 4, 0).reshape(-1, self.weight.shape[0])
+        return rows.reshape(-1, kernel.shape[0]) @ kernel * self.scale
+
+
+def test_fold_constant_reshapes_makes_the_kernel_a_constant_with_the_same_values():
+    module = SparseKernelGemm().eval()
+    model = exported(module, torch.randn(5, 27 * 32))
+    initializers = {init.name for init in model.graph.initializer}
+    reshapes = [n for n in model.graph.node if n.op_type == "Reshape"]
+    assert any(n.input[0] in initializers for n in reshapes), "the exporter now folds large kernels itself"
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    assert fold_scales_into_matmul_weights(model) == 0  # the kernel is computed, so the scale cannot fold yet
+    assert fold_constant_reshapes(model) == 1
+    onnx.checker.check_model(model, full_check=True)
+    kernels = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    matmul = next(n for n in model.graph.node if n.op_type == "MatMul")
+    expected = module.weight.detach().permute(1, 2, 3, 4, 0).reshape(27 * 32, 16).numpy()
+    np.testing.assert_array_equal(kernels[matmul.input[1]], expected)
+    assert op_count(model, "Reshape") == op_count(before, "Reshape") - 1  # the input's Reshape stays
+    # The 5-D weight and the kernel's shape are gone, the kernel is one initializer: one fewer in all.
+    assert len(model.graph.initializer) == len(before.graph.initializer) - 1
+    assert all(len(init.dims) <= 2 for init in model.graph.initializer)
+    rng = np.random.default_rng(2)
+    for x in (rng.standard_normal((40, 27 * 32)).astype(np.float32), np.zeros((0, 27 * 32), np.float32)):
+        np.testing.assert_array_equal(run(model, x)[0], run(before, x)[0])
+    assert fold_scales_into_matmul_weights(model) == 1 and fold_constant_reshapes(model) == 0
+
+
+def test_fold_constant_reshapes_reads_zero_and_minus_one_as_onnx_does():
+    """A 0 in the shape copies the input's dimension unless ``allowzero``; -1 is inferred."""
+    values = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    for shape, allowzero, expected in (([0, -1], 0, (2, 12)), ([-1, 0, 4], 0, (2, 3, 4)), ([0, 4, 6], 1, None)):
+        graph = helper.make_graph(
+            [helper.make_node("Reshape", ["table", "shape"], ["reshaped"], allowzero=allowzero),
+             helper.make_node("Add", ["reshaped", "x"], ["y"])], "g",
+            [helper.make_tensor_value_info("x", TensorProto.FLOAT, None)],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+            [numpy_helper.from_array(values, "table"), numpy_helper.from_array(np.array(shape, np.int64), "shape")])
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+        if expected is None:  # allowzero with a 0 beside a non-zero element count: no valid reshape
+            with pytest.raises(ValueError):
+                fold_constant_reshapes(model)
+            continue
+        assert fold_constant_reshapes(model) == 1
+        folded = numpy_helper.to_array(next(i for i in model.graph.initializer if i.name == "reshaped"))
+        assert folded.shape == expected
+        np.testing.assert_array_equal(folded, values.reshape(expected))
+
+
 def test_every_sparse_gemm_of_the_exported_detector_has_its_scale_folded(shipped_onnx):
-    """In the shipped file no MatMul by a constant kernel is followed by a Mul: onnxruntime then fuses each
-    sparse GEMM with its BatchNorm shift and ReLU (FusedGemm)."""
+    """In the shipped file, and in the unsimplified copy the benchmark profiles, every sparse GEMM multiplies by
+    a constant kernel and no Mul follows it: onnxruntime then fuses each with its BatchNorm shift and ReLU
+    (FusedGemm), and the profile times the GEMMs the shipped file runs."""
     path, _ = shipped_onnx
-    model = onnx.load(path, load_external_data=False)
-    constants = {init.name for init in model.graph.initializer}
-    readers: dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            readers.setdefault(name, []).append(node)
-    gemms = [node for node in model.graph.node if node.op_type == "MatMul" and node.input[1] in constants]
-    assert len(gemms) >= 12
-    assert not [g.name for g in gemms if any(r.op_type == "Mul" for r in readers.get(g.output[0], []))]
+    counts = []
+    for file in (path, path.with_suffix(".unsimplified.onnx")):
+        model = onnx.load(file, load_external_data=False)
+        constants = {init.name for init in model.graph.initializer}
+        readers: dict[str, list] = {}
+        for node in model.graph.node:
+            for name in node.input:
+                readers.setdefault(name, []).append(node)
+        by_rows = [node for node in model.graph.node if node.op_type == "MatMul" and node.input[0] not in constants]
+        gemms = [node for node in by_rows if node.input[1] in constants]
+        assert len(gemms) >= 12 and len(gemms) == len(by_rows), file.name
+        assert not [g.name for g in gemms if any(r.op_type == "Mul" for r in readers.get(g.output[0], []))]
+        counts.append(len(gemms))
+    assert counts[0] == counts[1]
