@@ -18,7 +18,12 @@ from tadp.runtime.session import create_session
 
 from .timing import median_ms
 
-__all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times"]
+__all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times", "nodes_time",
+           "GEMM_OPS"]
+
+# The node types onnxruntime runs a sparse convolution's GEMM as (a MatMul by a constant kernel becomes FusedGemm
+# with the shift and ReLU, or stays MatMul).
+GEMM_OPS = frozenset({"MatMul", "FusedGemm", "Gemm", "FusedMatMul"})
 
 
 def stage_of_file_nodes(original) -> tuple[dict[str, str], dict[str, str]]:
@@ -80,7 +85,9 @@ def stage_of_optimized_nodes(original, optimized) -> dict[str, str]:
 
 
 def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, repeat: int) -> dict:
-    """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one."""
+    """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one,
+    and the time of the sparse backbone's GEMM nodes alone (``sparse_gemm_ms``: the rest of that stage is the
+    gathers that build their rows)."""
     import onnx
 
     session = create_session(production, threads)
@@ -90,9 +97,12 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
     original = onnx.load(profiling)
     optimized_path = os.path.join(tempfile.gettempdir(), f"tadp_optimized_{os.getpid()}.onnx")
     create_session(profiling, threads, optimized_path=optimized_path)
-    stage_of_node = stage_of_optimized_nodes(original, onnx.load(optimized_path, load_external_data=False))
+    optimized = onnx.load(optimized_path, load_external_data=False)
+    stage_of_node = stage_of_optimized_nodes(original, optimized)
     Path(optimized_path).unlink()
-    out["unattributed_ms"] = {}
+    sparse_gemms = {node.name for node in optimized.graph.node
+                    if node.op_type in GEMM_OPS and stage_of_node.get(node.name) == "sparse backbone"}
+    out["unattributed_ms"], out["sparse_gemm_ms"] = {}, {}
     for name, points in clouds.items():
         s = create_session(profiling, threads,
                            profile_prefix=os.path.join(tempfile.gettempdir(), f"tadp_profile_{os.getpid()}"))
@@ -102,7 +112,33 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
         events = json.loads(profile.read_text())
         profile.unlink()
         out["stage_ms"][name], out["unattributed_ms"][name] = stage_times(events, stage_of_node)
+        out["sparse_gemm_ms"][name] = nodes_time(events, sparse_gemms)
     return out
+
+
+def _timed_runs(events: list[dict]) -> list[float]:
+    """Start times of the runs that count: all but the first (a warm-up: first allocations, kernel set-up);
+    with one run only, that run."""
+    starts = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
+    return starts[1:] if len(starts) > 1 else starts[:1] or [0]
+
+
+def _kernel_events(events: list[dict], timed: list[float]):
+    """``(run index, node name, ms)`` of every node kernel event of a timed run."""
+    for event in events:
+        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time") and event["ts"] >= timed[0]:
+            yield (bisect.bisect_right(timed, event["ts"]) - 1, event["name"][: -len("_kernel_time")],
+                   event["dur"] / 1e3)
+
+
+def nodes_time(events: list[dict], nodes: set[str]) -> float:
+    """The median over the timed runs (as :func:`stage_times`) of the summed kernel milliseconds of ``nodes``."""
+    timed = _timed_runs(events)
+    per_run = [0.0 for _ in timed]
+    for run, name, ms in _kernel_events(events, timed):
+        if name in nodes:
+            per_run[run] += ms
+    return statistics.median(per_run)
 
 
 def stage_times(events: list[dict], stage_of_node: dict[str, str]) -> tuple[dict[str, float], float]:
@@ -117,18 +153,14 @@ def stage_times(events: list[dict], stage_of_node: dict[str, str]) -> tuple[dict
         stage_ms: ``{stage: ms}`` over :data:`STAGE_NAMES`.
         unattributed_ms: the median time of the nodes :func:`stage_of_optimized_nodes` could not place.
     """
-    starts = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
-    timed = starts[1:] if len(starts) > 1 else starts[:1] or [0]
+    timed = _timed_runs(events)
     per_run = [dict.fromkeys(STAGE_NAMES, 0.0) for _ in timed]
     unattributed = [0.0 for _ in timed]
-    for event in events:
-        if event.get("cat") != "Node" or not event["name"].endswith("_kernel_time") or event["ts"] < timed[0]:
-            continue
-        run = bisect.bisect_right(timed, event["ts"]) - 1
-        stage = stage_of_node.get(event["name"][: -len("_kernel_time")])
+    for run, name, ms in _kernel_events(events, timed):
+        stage = stage_of_node.get(name)
         if stage is None:
-            unattributed[run] += event["dur"] / 1e3
+            unattributed[run] += ms
         else:
-            per_run[run][stage] += event["dur"] / 1e3
+            per_run[run][stage] += ms
     stage_ms = {stage: statistics.median(run[stage] for run in per_run) for stage in STAGE_NAMES}
     return stage_ms, statistics.median(unattributed)

@@ -36,6 +36,18 @@ def to_markdown(report: dict) -> str:
             rate = gflop / (onnx_ms / 1e3) if onnx_ms > 0 and gflop else 0.0
             lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if eager is None else f'{eager:.1f}'} | "
                          f"{gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
+    lines += ["", "Sparse backbone in onnxruntime: its GEMM nodes apart from the gathers that build their rows; GFLOP/s "
+                  "on the FLOPs the GEMMs execute (every tap, empty ones multiply a zero row) and on the real "
+                  "neighbour pairs only (what spconv executes):", "",
+              "| cloud | stage ms | GEMM nodes ms | gathers and the rest ms | GEMM GFLOP | GEMM GFLOP/s | % of GEMM peak "
+              "| real-pair GFLOP | GFLOP/s on real pairs |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in report["clouds"].items():
+        stage_ms, gemm_ms = r["onnx_stage_ms"].get("sparse backbone", 0.0), r.get("sparse_gemm_onnx_ms", 0.0)
+        gflop, real = r["gflop"].get("sparse backbone", 0.0), r.get("sparse_real_pair_gflop", 0.0)
+        rate = gflop / (gemm_ms / 1e3) if gemm_ms > 0 else 0.0
+        real_rate = real / (gemm_ms / 1e3) if gemm_ms > 0 else 0.0
+        lines.append(f"| {name} | {stage_ms:.1f} | {gemm_ms:.1f} | {stage_ms - gemm_ms:.1f} | {gflop:.2f} | "
+                     f"{rate:.0f} | {100 * rate / peak:.0f}% | {real:.2f} | {real_rate:.0f} |")
     if "runtimes" in report:
         combos = report["runtimes"]
         clouds = list(next(iter(combos.values()))) if combos else []

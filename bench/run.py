@@ -3,7 +3,8 @@
 * per stage (voxelize, index maps, sparse backbone, neck, head, decode, NMS) and end to end: onnxruntime with
   the ONNX file, PyTorch eager with the same model, and for the sparse backbone real spconv (one thread: its
   CPU kernels are wrong with more) and our ops in PyTorch;
-* FLOPs per stage and achieved GFLOP/s against this machine's fp32 GEMM peak, measured in the same run;
+* FLOPs per stage and achieved GFLOP/s against this machine's fp32 GEMM peak, measured in the same run; for the
+  sparse backbone also its GEMM nodes alone, on the FLOPs they execute and on the real neighbour pairs only;
 * cost against the work: full sweeps range-cropped to 5k..120k points, with active voxels;
 * the file x runtime x precision: float32 and int8 files on onnxruntime and OpenVINO (f32, bf16), end to end, and
   the float32 file on OpenVINO per stage (its node counters, :mod:`tadp.bench.openvino_profile`);
@@ -69,7 +70,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
     from tadp.core.nms import rotated_nms
     from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
-    from tadp.models.info import stage_costs
+    from tadp.models.info import sparse_pair_flops, stage_costs
 
     torch.set_num_threads(threads)
     model = build_model(preset, checkpoint)
@@ -125,7 +126,9 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
                    "onnx_stage_ms": onnx_times["stage_ms"][name],
                    "onnx_unattributed_ms": onnx_times["unattributed_ms"][name],
                    "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
-                   "gflop": {k: c.flops / 1e9 for k, c in costs.items()}}
+                   "gflop": {k: c.flops / 1e9 for k, c in costs.items()},
+                   "sparse_gemm_onnx_ms": onnx_times["sparse_gemm_ms"][name],
+                   "sparse_real_pair_gflop": sparse_pair_flops(model, tensor) / 1e9}
             row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]
             if name in frames:
                 row["spconv_backbone_ms"], row["ours_torch_backbone_1thread_ms"] = backbone_vs_spconv(

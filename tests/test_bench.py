@@ -28,6 +28,9 @@ def test_quick_benchmark(kitti_dir):
     # Every node onnxruntime runs is attributed, the ones it renamed (NCHWc convs, fusions, reorders) included.
     assert row["onnx_unattributed_ms"] <= 0.02 * sum(row["onnx_stage_ms"].values())
     assert np.isfinite(row["spconv_backbone_ms"]) and row["spconv_backbone_ms"] > 0
+    # The sparse backbone's GEMM nodes are part of its time; the real pairs are a part of the executed FLOPs.
+    assert 0 < row["sparse_gemm_onnx_ms"] < row["onnx_stage_ms"]["sparse backbone"]
+    assert 0 < row["sparse_real_pair_gflop"] < row["gflop"]["sparse backbone"]
     service = report["service"]
     for clients in ("1", "2", "4"):
         s = service[clients]
@@ -63,6 +66,7 @@ def test_quick_benchmark(kitti_dir):
             assert 0.3 * ms < sum(per_stage.values()) < 3 * ms
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
+    assert "GFLOP/s on real pairs" in table
     assert "int8 onnxruntime f32" in table and all(f"Not timed, `{c}`" in table for c in unavailable)
     assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
 
@@ -109,7 +113,7 @@ def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
 def test_stage_times_are_the_median_run_without_the_warm_up():
     """Each stage's time is its median over the timed runs: the warm-up run does not count, and one run caught in
     a slow spell does not move the result (the mean would: 10 -> 40 ms here)."""
-    from tadp.bench.profile import stage_times
+    from tadp.bench.profile import nodes_time, stage_times
 
     def run(start: float) -> dict:
         return {"cat": "Session", "name": "model_run", "ts": start, "dur": 90}
@@ -128,3 +132,6 @@ def test_stage_times_are_the_median_run_without_the_warm_up():
     # One run only (no warm-up to drop): that run counts.
     stage_ms, _ = stage_times(events[:3], stage_of_node)
     assert stage_ms["voxelize"] == 500.0
+    # A set of nodes (the sparse GEMMs) by the same rule: summed within each run, the median over the runs.
+    assert nodes_time(events, {"gemm_a"}) == 5.0 and nodes_time(events, {"gemm_a", "scatter"}) == 9.0
+    assert nodes_time(events, set()) == 0.0 and nodes_time(events[:3], {"gemm_a"}) == 500.0

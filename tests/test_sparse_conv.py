@@ -310,3 +310,32 @@ def test_key_misuse_is_reported():
         ours.SubMConv3d(3, 2, 3)(x)
     with pytest.raises(TypeError, match="int32"):
         ours.SparseConvTensor(torch.randn(1, 2), torch.zeros(1, 4, dtype=torch.int64), [4, 4, 4], 1)
+
+
+def test_real_pair_flops_are_the_pairs_spconv_executes(kitti_dir):
+    """``sparse_pair_flops`` (the benchmark's FLOPs on real pairs) against the pair lists spconv builds for the
+    same backbone and voxels. spconv stores a strided conv's pairs per tap; for a submanifold conv it stores one
+    of each mirrored tap pair (offsets k and -k give the same pairs swapped) and runs the centre tap on every site,
+    so its executed pairs are ``2 * stored + sites``."""
+    from tadp.bench.spconv_twin import spconv_backbone
+    from tadp.models import build_model
+    from tadp.models.info import sparse_pair_flops
+
+    spconv = spconv_module()
+    model = build_model("tadp_lite_kitti_car", None).eval()
+    points = torch.from_numpy(load_frame(kitti_dir, "000008"))
+    ref, _ = spconv_backbone(model.backbone_3d)
+    with torch.no_grad():
+        features, coords = model.voxelize(points)
+        indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+        x = ref(spconv.SparseConvTensor(features, indices, model.backbone_3d.sparse_shape, 1))
+    expected, layers = 0, 0
+    for module in ref.modules():
+        if isinstance(module, (spconv.SubMConv3d, spconv.SparseConv3d)):
+            recorded = x.indice_dict[module.indice_key]
+            stored = int(recorded.indice_pair_num.sum())
+            pairs = 2 * stored + len(recorded.indices) if isinstance(module, spconv.SubMConv3d) else stored
+            expected += 2 * pairs * module.in_channels * module.out_channels
+            layers += 1
+    assert layers == 12 and expected > 0
+    assert sparse_pair_flops(model, points) == expected
