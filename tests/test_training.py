@@ -68,7 +68,7 @@ def test_generator_is_deterministic_and_its_labels_are_consistent(tmp_path):
     b_points, b_labels = generate_frame(7)
     assert np.array_equal(a_points, b_points) and [o.__dict__.keys() for o in a_labels]
     assert generate_frame(8)[0].shape != a_points.shape or not np.array_equal(generate_frame(8)[0], a_points)
-    write_dataset(tmp_path, 6, seed=3, progress=False)
+    write_dataset(tmp_path, 8, seed=3, progress=False)
     dataset = KittiDataset(tmp_path, fov_only=False)
     cars = occluded = 0
     for i in range(len(dataset)):
@@ -142,6 +142,35 @@ def test_porous_primitive_passes_some_rays_and_scatters_the_rest():
     assert abs(share.mean() - 0.5) < 0.03 and abs(share.std() - 1 / math.sqrt(12)) < 0.02
     solid_depth, solid_kept = _porous(t, hit, chord, 0.0, np.random.default_rng(0))
     assert np.array_equal(solid_kept, hit) and np.array_equal(solid_depth[hit], t[hit])
+
+
+def test_each_laser_is_off_its_nominal_elevation_by_one_error_per_frame(monkeypatch):
+    """Generator version 6: a frame is version 5's with each point turned in elevation by its laser's
+    calibration error (one draw per laser and frame, 0.2 degrees), its range and reflectance unchanged. (Its
+    labels count the turned points, so a car whose few points leave its box can lose its label.)"""
+    from tadp.models.training import synth
+
+    def elevations(points):
+        return np.arcsin(points[:, 2] / np.linalg.norm(points[:, :3], axis=1))
+
+    turned = {seed: generate_frame(seed) for seed in (11, 12)}
+    monkeypatch.setattr(synth, "BEAM_ELEVATION_ERROR", 0.0)
+    errors = {}
+    for seed, (points, _) in turned.items():
+        nominal, _ = generate_frame(seed)
+        assert points.shape == nominal.shape
+        np.testing.assert_array_equal(points[:, 3], nominal[:, 3])
+        np.testing.assert_allclose(np.linalg.norm(points[:, :3], axis=1), np.linalg.norm(nominal[:, :3], axis=1),
+                                   rtol=1e-5, atol=1e-5)
+        beam = np.abs(elevations(nominal)[:, None] - synth.ELEVATIONS[None, :]).argmin(axis=1)
+        shift = elevations(points) - elevations(nominal)
+        errors[seed] = np.full(len(synth.ELEVATIONS), np.nan)
+        for b in np.unique(beam):
+            assert np.ptp(shift[beam == b]) < 2e-5  # one error per laser (float32 rounding aside)
+            errors[seed][b] = np.median(shift[beam == b])
+        assert np.isfinite(errors[seed]).sum() > 50 and 0.1 < np.degrees(np.nanstd(errors[seed])) < 0.3
+    both = np.isfinite(errors[11]) & np.isfinite(errors[12])
+    assert abs(np.corrcoef(errors[11][both], errors[12][both])[0, 1]) < 0.5  # drawn again for every frame
 
 
 def test_hard_negatives_stand_clear_of_labelled_objects_and_are_car_sized():

@@ -9,6 +9,7 @@ rounded body inside the label box, plates and lamps, a tapered cabin of mostly t
 (rays pass under the body between the wheels), vans, pedestrians and cyclists.
 Foliage is porous: a ray may pass through it or stop anywhere inside it, so it returns a volume of scattered
 points, not a surface. Range noise, dropout (more at range and on glass) and intensity per material follow.
+Each laser's elevation is off its nominal angle by a residual calibration error (0.2 degrees, per frame).
 Occlusion comes from the casting itself: the share of an object's rays that reach it first; truncation
 from its projection into image 2 with the real KITTI calibration of the 2011_09_26 drive.
 
@@ -36,7 +37,10 @@ __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_datase
 #    filled to 5-75 % per street instead of 75 % everywhere.
 # 5: cars as real scans see them: a rounded body inside the label box, mostly dark paint, retro-reflective
 #    plates and lamps, a tapered cabin whose windows let most rays through.
-SYNTH_VERSION = "5"
+# 6: each laser's elevation off its nominal angle by a residual calibration error, drawn per frame, so that the
+#    rings do not lie exactly on the surfaces they hit (real cars' bottoms sit 0.12 m above the lowest point near
+#    them, version 5's 0.04).
+SYNTH_VERSION = "6"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
 
@@ -56,6 +60,12 @@ ELEVATIONS = np.radians(np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace
 # FOV points per frame against the real 19k and 1.5-2.4x the real points per car at every range; 0.14 gives 19k.
 AZIMUTH_STEP = math.radians(0.14)
 AZIMUTHS = np.arange(-math.pi / 2, math.pi / 2, AZIMUTH_STEP)
+# A point is placed along its laser's nominal direction, while the laser itself points off it by a residual of
+# the sensor's calibration: per laser and frame, normal with this deviation. Measured with ``tadp scan-stats``
+# on 200 frames: car bottoms above the lowest point near them +0.04 m with none, +0.07 at 0.1 degrees, +0.09 at
+# 0.2 (real frames +0.12), and the share of a car's points within 0.1 m of its box bottom 0.09 / 0.08 / 0.07
+# (real 0.07).
+BEAM_ELEVATION_ERROR = math.radians(0.2)
 
 
 @dataclass
@@ -356,9 +366,9 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
     return street, objects, static, negatives
 
 
-def _ray_directions() -> np.ndarray:
+def _ray_directions(elevations: np.ndarray = ELEVATIONS) -> np.ndarray:
     """``[64, A, 3]`` unit ray directions (beam, azimuth)."""
-    el, az = np.meshgrid(ELEVATIONS, AZIMUTHS, indexing="ij")
+    el, az = np.meshgrid(elevations, AZIMUTHS, indexing="ij")
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
@@ -446,7 +456,12 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     keep = np.isfinite(depth) & (depth < MAX_RANGE)
     dropout = 0.04 + 0.25 * np.clip(depth / MAX_RANGE, 0, 1) + 0.6 * glass
     keep &= rng.random(shape) >= dropout
-    xyz = _DIRECTIONS * np.where(keep, measured, 0)[..., None]
+    # Cast along the nominal directions, placed along ones off by each laser's calibration error: the same as
+    # casting along the true ones and placing along the nominal. Its own generator, so that a frame's scene,
+    # noise and labels draw what they drew before the error existed (version 5's frame, its points turned; the
+    # labels count the turned points).
+    errors = np.random.default_rng((seed, 6)).normal(0.0, BEAM_ELEVATION_ERROR, len(ELEVATIONS))
+    xyz = _ray_directions(ELEVATIONS + errors) * np.where(keep, measured, 0)[..., None]
     intensity = np.clip(reflect * (1 - 0.3 * np.clip(depth / 80, 0, 1)) + rng.normal(0, 0.04, shape), 0, 0.99)
     points = np.concatenate([xyz[keep], intensity[keep][:, None]], axis=1).astype(np.float32)
     # Visibility is the share of the object's rays that reached it first, before the sensor's dropout (windows
