@@ -14,7 +14,9 @@ from tadp.core.cloud_formats import DecodeLimits
 BUDGET = int(os.environ.get("TADP_FUZZ_EXAMPLES", "400"))
 FUZZ = settings(max_examples=BUDGET, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-SECONDS = 2.0
+# A bound that catches a hang (a decoder looping on a bad length), not a speed: under tracemalloc, on this shared
+# host with a third of its time stolen, one mutated 1 MB form took 2.1 s to be refused.
+SECONDS = 10.0
 NASTY = [b"-1", b"0", b"1", b"4", b"65", b"4097", b"99999999999999999999", b"1e309", b"nan", b"inf", b"x", b"y",
          b"_", b"", b"'a'", b"None", b"True", b"(1,)", b"((3,), 4)", b"3j", b"{}", b"[", b"(", b"ascii", b"binary",
          b"binary_compressed", b"F", b"U", b"I", b"8", b"float", b"list", b"vertex", b"end_header", b"DATA",

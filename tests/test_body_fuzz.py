@@ -3,7 +3,7 @@ read in random chunks, with a fixed example budget per case.
 
 Property: :func:`tadp.service.body.read_cloud_request` returns a cloud within the limits or raises
 :class:`~tadp.service.errors.ApiError` with a 4xx status (what the client gets); never another exception, never
-more than 2 s, never a peak allocation beyond what the limits admit (the decoders' own bound,
+more than 10 s (a hang), never a peak allocation beyond what the limits admit (the decoders' own bound,
 ``allocation_limit``). Derandomized; the counts appear in pytest's summary beside the decoders'."""
 
 from __future__ import annotations

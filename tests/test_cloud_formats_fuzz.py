@@ -1,7 +1,7 @@
 """Property-based fuzzing of the cloud decoders (hypothesis), with a fixed example budget per format.
 
 Property: for any bytes, a decoder returns a valid cloud (``[N, 4]`` float32, at most the point limit) or
-raises CloudFormatError; never another exception, never more than 2 s, never a peak allocation beyond a few
+raises CloudFormatError; never another exception, never more than 10 s (a hang), never a peak allocation beyond a few
 copies of what the limits admit (tracemalloc, numpy's buffers included), whatever a header declares. Inputs are
 valid files of every variant mutated (byte flips, truncation, insertion, deletion, header tokens swapped for
 nasty ones) and headers built from random field values. ``TADP_FUZZ_EXAMPLES`` sets the budget (default 400 per

@@ -59,16 +59,21 @@ def test_unsimplified_copy_is_the_same_graph_before_simplification(shipped_onnx,
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-5)
 
 
+def identity_model(graph) -> bytes:
+    # The opset named: onnx's default follows its newest release (1.24: 29), which onnxruntime may not run yet.
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString()
+
+
 def test_contract_violations_are_typed(tmp_path):
     x = helper.make_tensor_value_info("cloud", TensorProto.FLOAT, ["n", 4])
     y = helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["n", 4])
     graph = helper.make_graph([helper.make_node("Identity", ["cloud"], ["boxes"])], "g", [x], [y])
-    session = ort.InferenceSession(helper.make_model(graph).SerializeToString(), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(identity_model(graph), providers=["CPUExecutionProvider"])
     with pytest.raises(ContractError, match="input names"):
         check_contract(session)
     x = helper.make_tensor_value_info("points", TensorProto.FLOAT, [100, 4])
     graph = helper.make_graph([helper.make_node("Identity", ["points"], ["boxes"])], "g", [x], [y])
-    session = ort.InferenceSession(helper.make_model(graph).SerializeToString(), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(identity_model(graph), providers=["CPUExecutionProvider"])
     with pytest.raises(ContractError, match="fixed at 100"):
         check_contract(session)
 

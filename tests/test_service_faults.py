@@ -117,7 +117,8 @@ def _wrong_contract(path) -> None:
     x = helper.make_tensor_value_info("cloud", TensorProto.FLOAT, ["n", 4])
     y = helper.make_tensor_value_info("boxes", TensorProto.FLOAT, ["n", 4])
     graph = helper.make_graph([helper.make_node("Identity", ["cloud"], ["boxes"])], "g", [x], [y])
-    onnx.save(helper.make_model(graph), str(path))
+    # The opset named: onnx's default follows its newest release (1.24: 29), which onnxruntime may not run yet.
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), str(path))
 
 
 def test_serve_refuses_a_bad_model_in_one_line(shipped_onnx, tmp_path):
