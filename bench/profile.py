@@ -19,7 +19,7 @@ from tadp.runtime.session import create_session
 from .timing import median_ms
 
 __all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times", "nodes_time",
-           "GEMM_OPS"]
+           "stage_cuts", "stage_subgraphs", "GEMM_OPS"]
 
 # The node types onnxruntime runs a sparse convolution's GEMM as (a MatMul by a constant kernel becomes FusedGemm
 # with the shift and ReLU, or stays MatMul).
@@ -84,8 +84,100 @@ def stage_of_optimized_nodes(original, optimized) -> dict[str, str]:
     return resolved
 
 
+def _stage_of_cut_nodes(original) -> dict[str, str]:
+    """Stage of every node for cutting the graph: as :func:`stage_of_file_nodes`, except that a node without a
+    project frame (shape arithmetic the exporter shares) goes with the earliest stage that reads it, not with
+    decoding, so that no stage reads what a later stage computes."""
+    stage_of_node = {}
+    for node in original.graph.node:
+        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
+        stage_of_node[node.name] = stage_of_stack(stack, default=None)
+    readers: dict[str, list[str]] = {}
+    for node in original.graph.node:
+        for tensor in node.input:
+            readers.setdefault(tensor, []).append(node.name)
+    for node in reversed(original.graph.node):  # readers come later in topological order: already placed
+        if stage_of_node[node.name] is None:
+            stages = [stage_of_node[r] for tensor in node.output for r in readers.get(tensor, [])]
+            stage_of_node[node.name] = min(stages, key=STAGE_NAMES.index) if stages else "decode"
+    return stage_of_node
+
+
+def stage_cuts(original) -> dict[str, tuple[list[str], list[str]]]:
+    """Where each stage of the graph begins and ends: ``{stage: (inputs, outputs)}``, the tensors its nodes read
+    from another stage's nodes or the graph's input, and the tensors of its own that another stage's nodes read or
+    the graph returns. Tensors computed from constants alone are not cut at (a cut stage recomputes the ones it
+    needs). Stages without nodes are left out; in :data:`STAGE_NAMES` order, each stage reads only the graph's
+    input and earlier stages."""
+    stage_of_node = _stage_of_cut_nodes(original)
+    stage_of_tensor = {t: stage_of_node[n.name] for n in original.graph.node for t in n.output}
+    graph_inputs = {i.name for i in original.graph.input}
+    constant = {i.name for i in original.graph.initializer}
+    for node in original.graph.node:  # nodes are in topological order
+        if all(not i or i in constant for i in node.input):
+            constant.update(node.output)
+    cuts: dict[str, tuple[list[str], list[str]]] = {}
+    for node in original.graph.node:
+        stage = stage_of_node[node.name]
+        inputs, _ = cuts.setdefault(stage, ([], []))
+        for tensor in node.input:
+            if not tensor or tensor in constant or tensor in inputs:
+                continue
+            if tensor in graph_inputs or stage_of_tensor[tensor] != stage:
+                inputs.append(tensor)
+                _, producer_outputs = cuts.setdefault(stage_of_tensor.get(tensor, ""), ([], []))
+                if tensor not in producer_outputs:
+                    producer_outputs.append(tensor)
+    for output in original.graph.output:
+        stage = stage_of_tensor.get(output.name)
+        if stage is not None and output.name not in cuts[stage][1]:
+            cuts[stage][1].append(output.name)
+    cuts.pop("", None)  # the graph's input, produced by no stage
+    return {stage: cuts[stage] for stage in STAGE_NAMES if stage in cuts and cuts[stage][1]}
+
+
+def stage_subgraphs(original) -> tuple[dict, object]:
+    """Each stage cut out of ``original`` as a graph of its own (``{stage: (ModelProto, inputs)}``), and a copy of
+    ``original`` that also returns every tensor a cut reads, to feed the cuts with."""
+    import onnx
+    from onnx.utils import Extractor
+
+    cuts = stage_cuts(original)
+    extractor = Extractor(original)
+    subgraphs = {stage: (extractor.extract_model(inputs, outputs), inputs) for stage, (inputs, outputs) in cuts.items()}
+    graph_inputs = {i.name for i in original.graph.input}
+    returned = {o.name for o in original.graph.output}
+    types = {v.name: v.type for v in extractor.model.graph.value_info}
+    feeding = onnx.ModelProto()
+    feeding.CopyFrom(original)
+    for tensor in dict.fromkeys(t for inputs, _ in cuts.values() for t in inputs):
+        if tensor not in graph_inputs and tensor not in returned:
+            feeding.graph.output.append(onnx.ValueInfoProto(name=tensor, type=types[tensor]))
+    return subgraphs, feeding
+
+
+def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
+    """``{cloud: {stage: ms}}``: each stage cut out of the graph and timed alone by the wall clock (median of
+    ``repeat`` runs after a warm-up), fed what the whole graph computed for it. Unlike the profiler's node times it
+    carries no per-node profiling cost, and it is timed as the eager stages are: one stage at a time."""
+    subgraphs, feeding = stage_subgraphs(original)
+    feeder = create_session(feeding.SerializeToString(), threads)
+    names = [o.name for o in feeder.get_outputs()]
+    sessions = {stage: (create_session(model.SerializeToString(), threads), inputs)
+                for stage, (model, inputs) in subgraphs.items()}
+    out = {}
+    for name, points in clouds.items():
+        values = dict(zip(names, feeder.run(None, {"points": points})), points=points)
+        out[name] = dict.fromkeys(STAGE_NAMES, 0.0)
+        for stage, (session, inputs) in sessions.items():
+            feeds = {tensor: values[tensor] for tensor in inputs}
+            out[name][stage] = median_ms(lambda: session.run(None, feeds), repeat)
+    return out
+
+
 def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, repeat: int) -> dict:
-    """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one,
+    """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one
+    (the profiler's node times, and each stage cut out and timed alone: ``stage_alone_ms``),
     and the time of the sparse backbone's GEMM nodes alone (``sparse_gemm_ms``: the rest of that stage is the
     gathers that build their rows)."""
     import onnx
@@ -102,6 +194,7 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
     Path(optimized_path).unlink()
     sparse_gemms = {node.name for node in optimized.graph.node
                     if node.op_type in GEMM_OPS and stage_of_node.get(node.name) == "sparse backbone"}
+    out["stage_alone_ms"] = _stage_alone_ms(original, clouds, threads, repeat)
     out["unattributed_ms"], out["sparse_gemm_ms"] = {}, {}
     for name, points in clouds.items():
         s = create_session(profiling, threads,

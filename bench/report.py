@@ -25,17 +25,23 @@ def to_markdown(report: dict) -> str:
         lines.append(f"| {name} | {r['points']} | {r['voxels']} | {r['onnx_ms']:.0f} | {r['eager_ms']:.0f} | "
                      f"{r['speedup_onnx_vs_eager']:.2f}x | {r['nms_ms']:.1f} | "
                      f"{'-' if sp is None else f'{sp:.0f}'} | {'-' if ours is None else f'{ours:.0f}'} |")
-    lines += ["", "Per stage (ms; GFLOP executed; achieved GFLOP/s in onnxruntime):", "",
-              "| cloud | stage | onnxruntime ms | PyTorch eager ms | GFLOP | onnxruntime GFLOP/s | % of GEMM peak |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "Per stage (ms; GFLOP executed; achieved GFLOP/s in onnxruntime, on the profiler's time). onnxruntime "
+                  "twice: the profiler's node times within whole-graph runs, and the stage cut out of the graph and "
+                  "timed alone by the wall clock, as each eager stage is timed:", "",
+              "| cloud | stage | onnxruntime ms (profiler) | onnxruntime ms (stage alone) | PyTorch eager ms | "
+              "alone / eager | GFLOP | onnxruntime GFLOP/s | % of GEMM peak |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for name, r in report["clouds"].items():
+        alone_ms = r.get("onnx_stage_alone_ms", {})
         for stage in STAGE_NAMES:
             onnx_ms = r["onnx_stage_ms"].get(stage, 0.0)
-            eager = r["eager_stage_ms"].get(stage)
+            alone, eager = alone_ms.get(stage), r["eager_stage_ms"].get(stage)
             gflop = r["gflop"].get(stage, 0.0)
             rate = gflop / (onnx_ms / 1e3) if onnx_ms > 0 and gflop else 0.0
-            lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if eager is None else f'{eager:.1f}'} | "
-                         f"{gflop:.2f} | {rate:.0f} | {100 * rate / peak:.0f}% |")
+            ratio = f"{alone / eager:.2f}x" if alone and eager else "-"
+            lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if alone is None else f'{alone:.1f}'} | "
+                         f"{'-' if eager is None else f'{eager:.1f}'} | {ratio} | {gflop:.2f} | {rate:.0f} | "
+                         f"{100 * rate / peak:.0f}% |")
     lines += ["", "Sparse backbone in onnxruntime: its GEMM nodes apart from the gathers that build their rows; GFLOP/s "
                   "on the FLOPs the GEMMs execute (every tap, empty ones multiply a zero row) and on the real "
                   "neighbour pairs only (what spconv executes):", "",

@@ -12,9 +12,11 @@
   uvicorn process, and its peak resident memory.
 
 onnxruntime runs in a spawned process that does no torch compute (PyTorch's OpenMP threads keep spinning after
-a torch op and slow onnxruntime in the same process). Per-stage onnxruntime times come from its profiler on an
-unsimplified copy of the graph, whose nodes keep the exporter's stack traces; each node is attributed to the
-stage whose source file produced it.
+a torch op and slow onnxruntime in the same process). Per-stage onnxruntime times come from an unsimplified copy
+of the graph, whose nodes keep the exporter's stack traces: each node is attributed to the stage whose source file
+produced it. Two figures per stage: the profiler's node times within whole-graph runs (they carry the profiler's
+cost per node, which weighs on stages of many small integer nodes), and the stage cut out of the graph and timed
+alone by the wall clock, as the eager stages are timed.
 """
 
 from __future__ import annotations
@@ -124,6 +126,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
                    "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
                    "onnx_stage_ms": onnx_times["stage_ms"][name],
+                   "onnx_stage_alone_ms": onnx_times["stage_alone_ms"][name],
                    "onnx_unattributed_ms": onnx_times["unattributed_ms"][name],
                    "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
                    "gflop": {k: c.flops / 1e9 for k, c in costs.items()},

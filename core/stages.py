@@ -48,11 +48,12 @@ def stage_of_output(output: str) -> str:
     return next(s.name for s in STAGES if output in s.outputs)
 
 
-def stage_of_stack(stack: str) -> str:
+def stage_of_stack(stack: str, default: str | None = "decode") -> str | None:
     """The stage of an exported node, from the innermost project frame of its stack trace (file and code line).
     The exporter records frames down to module ``forward`` calls, so map construction shows as the
     ``self.index_map(x)`` line of a sparse conv; in the detector's own file the method names the stage; nodes
-    with no project frame at all are counted as decoding."""
+    with no project frame at all (shape arithmetic the exporter shares between stages) get ``default``: counted
+    as decoding, unless the caller places them itself."""
     lines = stack.splitlines()
     frames = [(lines[i].strip(), lines[i + 1].strip() if i + 1 < len(lines) else "")
               for i in range(len(lines)) if lines[i].strip().startswith("File ")]
@@ -67,4 +68,4 @@ def stage_of_stack(stack: str) -> str:
             for stage in STAGES:
                 if method in stage.methods:
                     return stage.name
-    return "decode"
+    return default

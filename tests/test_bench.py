@@ -25,6 +25,10 @@ def test_quick_benchmark(kitti_dir):
     assert row["onnx_stage_ms"]["index maps"] > 0 and row["onnx_stage_ms"]["voxelize"] > 0
     # The profiled stages account for the graph's time (profiling adds overhead, so allow a wide band).
     assert 0.3 * row["onnx_ms"] < sum(row["onnx_stage_ms"].values()) < 3 * row["onnx_ms"]
+    # Each stage cut out and timed alone by the wall clock: every stage of the graph, together about its time.
+    alone = row["onnx_stage_alone_ms"]
+    assert set(alone) == set(STAGES) and all(alone[s] > 0 for s in STAGES)
+    assert 0.3 * row["onnx_ms"] < sum(alone.values()) < 3 * row["onnx_ms"]
     # Every node onnxruntime runs is attributed, the ones it renamed (NCHWc convs, fusions, reorders) included.
     assert row["onnx_unattributed_ms"] <= 0.02 * sum(row["onnx_stage_ms"].values())
     assert np.isfinite(row["spconv_backbone_ms"]) and row["spconv_backbone_ms"] > 0
@@ -66,7 +70,7 @@ def test_quick_benchmark(kitti_dir):
             assert 0.3 * ms < sum(per_stage.values()) < 3 * ms
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
-    assert "GFLOP/s on real pairs" in table
+    assert "GFLOP/s on real pairs" in table and "onnxruntime ms (stage alone)" in table
     assert "int8 onnxruntime f32" in table and all(f"Not timed, `{c}`" in table for c in unavailable)
     assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
 
@@ -135,3 +139,52 @@ def test_stage_times_are_the_median_run_without_the_warm_up():
     # A set of nodes (the sparse GEMMs) by the same rule: summed within each run, the median over the runs.
     assert nodes_time(events, {"gemm_a"}) == 5.0 and nodes_time(events, {"gemm_a", "scatter"}) == 9.0
     assert nodes_time(events, set()) == 0.0 and nodes_time(events[:3], {"gemm_a"}) == 500.0
+
+
+def test_stages_cut_out_of_the_graph_chain_back_into_it(shipped_onnx, kitti_dir):
+    """The cuts that ``stage_alone_ms`` times: every computing node of the profiled graph lies in exactly one of
+    them, each reads only the graph's input and earlier stages, and run one after another, each fed what the
+    earlier ones returned, they give the whole graph's boxes, scores and labels (two real frames; the file was
+    exported with a generated cloud)."""
+    import onnx
+
+    from tadp.bench.profile import _stage_of_cut_nodes, stage_cuts, stage_subgraphs
+    from tadp.runtime.session import create_session
+
+    path = shipped_onnx[0].with_suffix(".unsimplified.onnx")
+    original = onnx.load(str(path))
+    cuts = stage_cuts(original)
+    assert list(cuts) == list(STAGES)  # the shipped model has every stage, in order
+    constant = {i.name for i in original.graph.initializer}
+    computing = []
+    for node in original.graph.node:
+        if all(not i or i in constant for i in node.input):
+            constant.update(node.output)
+        else:
+            computing.append(node.name)
+    subgraphs, feeding = stage_subgraphs(original)
+    in_cuts = [n.name for model, _ in subgraphs.values() for n in model.graph.node
+               if not all(not i or i in constant for i in n.input)]
+    assert sorted(in_cuts) == sorted(computing)  # a partition: none left out, none in two cuts
+    stage_of_node = _stage_of_cut_nodes(original)
+    for stage, (model, _) in subgraphs.items():
+        assert {stage_of_node[n.name] for n in model.graph.node if n.name in set(computing)} == {stage}
+    produced = {"points"}
+    for stage, (inputs, outputs) in cuts.items():
+        assert set(inputs) <= produced, stage
+        produced |= set(outputs)
+
+    whole = create_session(str(path), 1)
+    parts = {stage: create_session(model.SerializeToString(), 1) for stage, (model, _) in subgraphs.items()}
+    fed = create_session(feeding.SerializeToString(), 1)
+    assert len(fed.get_outputs()) > len(whole.get_outputs())  # it also returns what the cuts read
+    for frame in ("000004", "000008"):
+        points = load_frame(kitti_dir, frame)
+        values = {"points": points}
+        for stage, session in parts.items():
+            names = [o.name for o in session.get_outputs()]
+            values.update(zip(names, session.run(None, {t: values[t] for t in cuts[stage][0]})))
+        expected = dict(zip([o.name for o in whole.get_outputs()], whole.run(None, {"points": points})))
+        assert len(expected["boxes"]) > 0
+        for name, array in expected.items():
+            np.testing.assert_allclose(values[name], array, rtol=1e-5, atol=1e-5, err_msg=f"{frame} {name}")
