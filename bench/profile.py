@@ -16,7 +16,7 @@ from pathlib import Path
 from tadp.core.stages import STAGE_NAMES, stage_of_stack
 from tadp.runtime.session import create_session
 
-from .timing import median_ms
+from .timing import median_ms, stage_median_ms
 
 __all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times", "nodes_time",
            "stage_cuts", "stage_subgraphs", "GEMM_OPS"]
@@ -157,9 +157,10 @@ def stage_subgraphs(original) -> tuple[dict, object]:
 
 
 def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
-    """``{cloud: {stage: ms}}``: each stage cut out of the graph and timed alone by the wall clock (median of
-    ``repeat`` runs after a warm-up), fed what the whole graph computed for it. Unlike the profiler's node times it
-    carries no per-node profiling cost, and it is timed as the eager stages are: one stage at a time."""
+    """``{cloud: {stage: ms}}``: each stage cut out of the graph and timed alone by the wall clock (the median of
+    :func:`stage_median_ms`, the eager stages' rule), fed what the whole graph computed for it. Unlike the
+    profiler's node times it carries no per-node profiling cost, and it is timed as the eager stages are: one
+    stage at a time."""
     subgraphs, feeding = stage_subgraphs(original)
     feeder = create_session(feeding.SerializeToString(), threads)
     names = [o.name for o in feeder.get_outputs()]
@@ -171,7 +172,7 @@ def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
         out[name] = dict.fromkeys(STAGE_NAMES, 0.0)
         for stage, (session, inputs) in sessions.items():
             feeds = {tensor: values[tensor] for tensor in inputs}
-            out[name][stage] = median_ms(lambda: session.run(None, feeds), repeat)
+            out[name][stage] = stage_median_ms(lambda: session.run(None, feeds), repeat)
     return out
 
 

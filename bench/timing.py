@@ -1,30 +1,5 @@
-"""Wall-clock timing shared by every benchmark."""
+"""Wall-clock timing for the benchmarks: :mod:`tadp.core.timing`, where ``tadp info`` reads it too."""
 
-from __future__ import annotations
+from tadp.core.timing import best_ms, median_ms, stage_median_ms, wall_times_ms
 
-import statistics
-import time
-
-__all__ = ["median_ms", "best_ms", "wall_times_ms"]
-
-
-def wall_times_ms(fn, repeat: int, warmup: int = 1) -> list[float]:
-    """Wall time of each of ``repeat`` runs of ``fn()`` in ms, after ``warmup`` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return times
-
-
-def median_ms(fn, repeat: int, warmup: int = 1) -> float:
-    """Median wall time of ``fn()`` in ms over ``repeat`` runs after ``warmup`` untimed ones."""
-    return statistics.median(wall_times_ms(fn, repeat, warmup))
-
-
-def best_ms(fn, repeat: int, warmup: int = 1) -> float:
-    """Fastest wall time of ``fn()`` in ms over ``repeat`` runs after ``warmup`` untimed ones."""
-    return min(wall_times_ms(fn, repeat, warmup))
+__all__ = ["median_ms", "best_ms", "wall_times_ms", "stage_median_ms"]

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from tadp.core.stages import STAGES
+from tadp.core.timing import stage_median_ms
 
 from .detector import SingleStageDetector
 
@@ -24,17 +24,12 @@ class StageCost:
 
 
 def _count(fn, repeat: int = 3):
-    """``fn()``'s result, its FLOPs, and its median time over ``repeat`` runs outside the counter (the counter's
-    dispatch overhead would distort the time)."""
+    """``fn()``'s result, its FLOPs, and its median time outside the counter (the counter's dispatch overhead
+    would distort the time): over ``repeat`` runs, or more for a fast stage (:func:`stage_median_ms`)."""
     counter = FlopCounterMode(display=False)
     with counter:
         out = fn()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return out, counter.get_total_flops(), sorted(times)[len(times) // 2]
+    return out, counter.get_total_flops(), stage_median_ms(fn, repeat)
 
 
 def _params(model, names: tuple[str, ...]) -> int:

@@ -188,3 +188,28 @@ def test_stages_cut_out_of_the_graph_chain_back_into_it(shipped_onnx, kitti_dir)
         assert len(expected["boxes"]) > 0
         for name, array in expected.items():
             np.testing.assert_allclose(values[name], array, rtol=1e-5, atol=1e-5, err_msg=f"{frame} {name}")
+
+
+def test_a_fast_stage_gets_more_runs_and_its_median():
+    """``stage_median_ms``: a stage that fits the budget many times is run up to the cap (here 21 timed runs of a
+    1 ms stage, one of them in a 'slow spell' that the median ignores); a slow one gets the runs asked for."""
+    import time
+
+    from tadp.core.timing import stage_median_ms
+
+    calls = []
+
+    def stage(ms: float, slow_call: int = -1):
+        def run():
+            calls.append(1)
+            time.sleep((ms * 40 if len(calls) == slow_call else ms) / 1e3)
+        return run
+
+    assert 0.9 < stage_median_ms(stage(1.0, slow_call=5), repeat=3) < 10.0
+    assert len(calls) == 1 + 21  # one untimed run, then the cap
+    calls.clear()
+    stage_median_ms(stage(60.0), repeat=3, budget_ms=100.0)
+    assert len(calls) == 1 + 3  # 100 ms fits one 60 ms run: the three asked for
+    calls.clear()
+    stage_median_ms(stage(10.0), repeat=3, budget_ms=100.0)
+    assert 1 + 3 <= len(calls) <= 1 + 10  # about 100 / 10 runs (sleep overshoots, so maybe fewer)
