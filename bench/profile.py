@@ -152,7 +152,9 @@ def stage_subgraphs(original) -> tuple[dict, object]:
     feeding.CopyFrom(original)
     for tensor in dict.fromkeys(t for inputs, _ in cuts.values() for t in inputs):
         if tensor not in graph_inputs and tensor not in returned:
-            feeding.graph.output.append(onnx.ValueInfoProto(name=tensor, type=types[tensor]))
+            output = feeding.graph.output.add(name=tensor)
+            if tensor in types:  # where shape inference could not type it, onnxruntime does
+                output.type.CopyFrom(types[tensor])
     return subgraphs, feeding
 
 
