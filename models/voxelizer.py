@@ -125,9 +125,10 @@ class Voxelizer(nn.Module):
             coords (Tensor[V, 3], int32): voxel cell ``(z, y, x)``.
         """
         points = self._check(points)
-        # Per column (one Split; not .all() over [N, 3], which exports as a Cast and a ReduceMin, nor a strided
-        # Slice per use). NaN compares false: dropped here.
-        columns = points.unbind(1)
+        # Per column, by one Split: the exporter writes ``unbind(1)`` as a Slice per column, which onnxruntime
+        # copies element by element. Not .all() over [N, 3] either, which exports as a Cast and a ReduceMin.
+        # NaN compares false: dropped here.
+        columns = [column.squeeze(1) for column in points.split(1, dim=1)]
         inside = torch.isfinite(columns[3])
         for column in columns[4:]:
             inside = inside & torch.isfinite(column)
