@@ -26,13 +26,17 @@ __all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "st
 GEMM_OPS = frozenset({"MatMul", "FusedGemm", "Gemm", "FusedMatMul"})
 
 
+def _stack_trace(node) -> str:
+    """The exporter's stack trace of an ONNX node ("" where it recorded none)."""
+    return next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
+
+
 def stage_of_file_nodes(original) -> tuple[dict[str, str], dict[str, str]]:
     """Stage of every node of the exported graph (by name) and of every tensor (by its producer), from the
     exporter's stack traces."""
     stage_of_node, stage_of_tensor = {}, {}
     for node in original.graph.node:
-        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
-        stage_of_node[node.name] = stage_of_stack(stack)
+        stage_of_node[node.name] = stage_of_stack(_stack_trace(node))
         for tensor in node.output:
             stage_of_tensor[tensor] = stage_of_node[node.name]
     return stage_of_node, stage_of_tensor
@@ -88,10 +92,7 @@ def _stage_of_cut_nodes(original) -> dict[str, str]:
     """Stage of every node for cutting the graph: as :func:`stage_of_file_nodes`, except that a node without a
     project frame (shape arithmetic the exporter shares) goes with the earliest stage that reads it, not with
     decoding, so that no stage reads what a later stage computes."""
-    stage_of_node = {}
-    for node in original.graph.node:
-        stack = next((p.value for p in node.metadata_props if p.key == "pkg.torch.onnx.stack_trace"), "")
-        stage_of_node[node.name] = stage_of_stack(stack, default=None)
+    stage_of_node = {node.name: stage_of_stack(_stack_trace(node), default=None) for node in original.graph.node}
     readers: dict[str, list[str]] = {}
     for node in original.graph.node:
         for tensor in node.input:
