@@ -90,6 +90,16 @@ def test_no_nonzero_transpose_is_left_in_the_exported_detector(shipped_onnx):
         assert op_count(model, "NonZero") >= 8 and not transposed
 
 
+def test_the_exported_voxelizer_reads_the_point_columns_by_one_split(shipped_onnx):
+    """In both files the cloud's columns come from one Split: a Slice per column, as the exporter writes
+    ``unbind(1)``, is copied element by element by onnxruntime (4 of the paper preset's 18 ms of voxelizing)."""
+    path, _ = shipped_onnx
+    for file in (path, path.with_suffix(".unsimplified.onnx")):
+        model = onnx.load(file, load_external_data=False)
+        readers = sorted(node.op_type for node in model.graph.node if "points" in node.input)
+        assert readers.count("Split") == 1 and "Slice" not in readers, readers
+
+
 class GemmThenAffine(torch.nn.Module):
     """A sparse conv's arithmetic as ``gather_gemm`` and ``batch_norm_rows`` export it: MatMul by a constant
     kernel, then a per-channel scale and shift; a second MatMul whose product is also an output."""
