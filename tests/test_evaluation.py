@@ -173,3 +173,69 @@ def test_recall_summary_counts():
     # the first finds car 1; its twin finds nothing left (false positive); the one on the Van is ignored; the
     # last is far from everything (false positive); car 2 is missed.
     assert recall_summary(gt, dt) == {"class": "Car", "found": 1, "total": 2, "false_positives": 2, "min_iou": 0.5}
+
+
+# The devkit's difficulty rules, each at its threshold: a ground-truth car on the boundary value and one just past
+# it. 50 detected ordinary cars plus the one test car, left undetected: counted, it is a false negative (recall at
+# most 50/51, AP40 97.5 instead of 100); outside the level, it is ignored and AP40 stays 100.
+LEVEL_CASES = [
+    # (level, property, value, counted at that level)
+    (0, "height_px", 40.0, False), (0, "height_px", 40.01, True),
+    (1, "height_px", 25.0, False), (1, "height_px", 25.01, True),
+    (2, "height_px", 25.0, False), (2, "height_px", 25.01, True),
+    (0, "occluded", 0, True), (0, "occluded", 1, False),
+    (1, "occluded", 1, True), (1, "occluded", 2, False),
+    (2, "occluded", 2, True), (2, "occluded", 3, False),
+    (0, "truncated", 0.15, True), (0, "truncated", 0.16, False),
+    (1, "truncated", 0.30, True), (1, "truncated", 0.31, False),
+    (2, "truncated", 0.50, True), (2, "truncated", 0.51, False),
+]
+
+
+@pytest.mark.parametrize("level, prop, value, counted", LEVEL_CASES,
+                         ids=[f"L{c[0]}-{c[1]}={c[2]}" for c in LEVEL_CASES])
+def test_difficulty_thresholds_decide_which_ground_truth_counts(level, prop, value, counted):
+    gt = many_cars(50) + [[car(-8.0, 40.0, **{prop: value})]]
+    dt = [[car(2.0, 20.0, score=0.9 - 0.001 * i)] for i in range(50)] + [[]]
+    result = evaluate(frames(*gt), frames(*dt))
+    # 51 ground truths, 50 found at precision 1: the 41 sampled recalls stop one short of recall 1.
+    assert ap(result, "3d", "AP40", level) == pytest.approx(39 / 40 * 100 if counted else 100.0)
+    assert ap(result, "3d", "AP11", level) == pytest.approx(10 / 11 * 100 if counted else 100.0)
+
+
+@pytest.mark.parametrize("level, height, ignored", [(0, 39.99, True), (0, 40.0, False), (1, 24.99, True),
+                                                    (1, 25.0, False), (2, 24.99, True), (2, 25.0, False)])
+def test_detections_below_the_level_height_are_ignored(level, height, ignored):
+    """A detection matching nothing, scored above every true positive: a false positive at the top of the
+    ranking (AP40 below 100) unless it is lower than the level's minimum height (``<``, not ``<=``)."""
+    gt = many_cars(50)
+    dt = [[car(2.0, 20.0, score=0.5 - 0.001 * i)] for i in range(50)]
+    dt[0].append(car(-8.0, 40.0, score=0.99, height_px=height))
+    result = evaluate(frames(*gt), frames(*dt))
+    assert (ap(result, "bev", "AP40", level) == pytest.approx(100.0)) is ignored
+
+
+def sampled_recalls(found: int, total: int) -> int:
+    """How many of the devkit's 41 score thresholds ``found`` true positives (best first, no false positive)
+    give among ``total`` ground truths: its getThresholds walk, by hand."""
+    current, kept = 0.0, 0
+    for i in range(found):
+        left, right = (i + 1) / total, (i + 2) / total if i < found - 1 else (i + 1) / total
+        if (right - current) < (current - left) and i < found - 1:
+            continue
+        kept += 1
+        current += 1 / 40
+    return min(kept, 41)
+
+
+def test_moderate_is_not_easy_nor_hard():
+    """One set whose AP differs at each level, so a rule moved from one level to another changes a figure:
+    two cars of 30 px (Moderate and Hard only) and one of occlusion 2 (Hard only), all missed, beside 50 found
+    cars. Precision is 1 at every kept threshold, so AP40 is (kept - 1) / 40."""
+    gt = many_cars(50) + [[car(-8.0, 40.0, height_px=30.0)], [car(-8.0, 40.0, height_px=30.0)],
+                          [car(-8.0, 40.0, occluded=2)]]
+    dt = [[car(2.0, 20.0, score=0.9 - 0.001 * i)] for i in range(50)] + [[], [], []]
+    result = evaluate(frames(*gt), frames(*dt))
+    for level, total in enumerate((50, 52, 53)):
+        assert ap(result, "3d", "AP40", level) == pytest.approx((sampled_recalls(50, total) - 1) / 40 * 100)
+    assert [ap(result, "3d", "AP40", level) for level in range(3)] == pytest.approx([100.0, 97.5, 95.0])
