@@ -54,7 +54,7 @@ def matched_share(reference: list[tuple], other: list[tuple], min_iou: float = 0
     one to one, the reference's best-scored boxes matched first. Each frame is ``(boxes [M, 7], scores [M],
     labels [M])``."""
     matched = total = 0
-    for (rb, rs, rl), (ob, os_, ol) in zip(reference, other):
+    for (rb, rs, rl), (ob, _, ol) in zip(reference, other):
         total += len(rb)
         if not len(rb) or not len(ob):
             continue

@@ -23,15 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import bev_iou, iou_3d
-from .kitti import KittiObject, read_labels
+from .kitti import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, KittiObject, read_labels
 
 __all__ = ["FrameAnnotations", "evaluate", "evaluate_folders", "format_table", "MIN_OVERLAPS", "evaluate_frames",
            "recall_summary"]
 
 METRICS = ("bbox", "bev", "3d")
-MIN_HEIGHT = (40, 25, 25)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.3, 0.5)
 NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}
 # Per class: (strict, loose) minimum overlaps for (bbox, bev, 3d), as the devkit and its Python port.
 MIN_OVERLAPS = {

@@ -17,14 +17,14 @@ from .cloud_formats.raw_bin import read_bin
 
 __all__ = ["Calibration", "KittiObject", "read_labels", "write_labels", "labels_text", "format_label",
            "camera_to_lidar_boxes", "lidar_to_camera_boxes", "fov_mask", "difficulty", "boxes_2d_from_lidar",
-           "read_points", "IMAGE_SIZE", "DIFFICULTY_NAMES"]
+           "read_points", "IMAGE_SIZE", "MIN_HEIGHT", "MAX_OCCLUSION", "MAX_TRUNCATION"]
 
 IMAGE_SIZE = (1242, 375)  # (width, height) of image_2 for the 2011_09_26 recordings
-DIFFICULTY_NAMES = ("Easy", "Moderate", "Hard")
-# Official devkit limits per level: minimum 2D height (px), maximum occlusion level, maximum truncation.
-_MIN_HEIGHT = (40, 25, 25)
-_MAX_OCCLUSION = (0, 1, 2)
-_MAX_TRUNCATION = (0.15, 0.3, 0.5)
+# The devkit's limits per level (Easy, Moderate, Hard): an object counts at a level when its 2D box is taller than
+# MIN_HEIGHT px and its occlusion and truncation are at most MAX_OCCLUSION and MAX_TRUNCATION.
+MIN_HEIGHT = (40, 25, 25)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.3, 0.5)
 
 
 @dataclass(frozen=True)
@@ -214,10 +214,11 @@ def fov_mask(points: np.ndarray, calib: Calibration, image_size: tuple[int, int]
 
 
 def difficulty(obj: KittiObject) -> int:
-    """0 Easy, 1 Moderate, 2 Hard by the devkit's height / occlusion / truncation limits; -1 if none applies."""
+    """0 Easy, 1 Moderate, 2 Hard: the easiest level at which the evaluation counts ``obj``
+    (:mod:`tadp.core.evaluation`); -1 if none."""
     for level in range(3):
-        if (obj.height_px >= _MIN_HEIGHT[level] and obj.occluded <= _MAX_OCCLUSION[level]
-                and obj.truncated <= _MAX_TRUNCATION[level]):
+        if (obj.height_px > MIN_HEIGHT[level] and obj.occluded <= MAX_OCCLUSION[level]
+                and obj.truncated <= MAX_TRUNCATION[level]):
             return level
     return -1
 

@@ -329,7 +329,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     labels = Path(args.gt) / "label_2" if (Path(args.gt) / "label_2").is_dir() else Path(args.gt)
     frames = sorted(p.stem for p in labels.glob("*.txt"))
-    read = lambda folder, f: FrameAnnotations.from_objects(  # noqa: E731
+    read = lambda folder, f: FrameAnnotations.from_objects(
         read_labels(folder / f"{f}.txt") if (folder / f"{f}.txt").exists() else [])
     summary = recall_summary([read(labels, f) for f in frames], [read(Path(args.pred), f) for f in frames],
                              classes[0])

@@ -239,3 +239,13 @@ def test_moderate_is_not_easy_nor_hard():
     for level, total in enumerate((50, 52, 53)):
         assert ap(result, "3d", "AP40", level) == pytest.approx((sampled_recalls(50, total) - 1) / 40 * 100)
     assert [ap(result, "3d", "AP40", level) for level in range(3)] == pytest.approx([100.0, 97.5, 95.0])
+
+
+@pytest.mark.parametrize("level, prop, value, counted", LEVEL_CASES,
+                         ids=[f"L{c[0]}-{c[1]}={c[2]}" for c in LEVEL_CASES])
+def test_an_objects_difficulty_is_where_the_evaluation_counts_it(level, prop, value, counted):
+    """``kitti.difficulty`` (which labels training selects by) and the evaluation draw the same lines."""
+    from tadp.core.kitti import difficulty
+
+    obj = car(-8.0, 40.0, **{prop: value})
+    assert (0 <= difficulty(obj) <= level) is counted

@@ -468,7 +468,7 @@ def generate_frame(seed: int) -> tuple[np.ndarray, list[KittiObject]]:
     # drop most of theirs, and that is not occlusion); the label count is what a reader finds inside its box.
     reached = np.isfinite(depth) & (depth < MAX_RANGE)
     first_hits = np.array([np.sum(reached & (owner == i)) for i in range(len(objects))])
-    return points, _labels(objects, points, first_hits, would_hit, rng)
+    return points, _labels(objects, points, first_hits, would_hit)
 
 
 def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
@@ -478,8 +478,8 @@ def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
     return int(((np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)).sum())
 
 
-def _labels(objects: list[SceneObject], points: np.ndarray, first_hits: np.ndarray, would_hit: np.ndarray,
-            rng: np.random.Generator) -> list[KittiObject]:
+def _labels(objects: list[SceneObject], points: np.ndarray, first_hits: np.ndarray,
+            would_hit: np.ndarray) -> list[KittiObject]:
     calib = KITTI_CALIBRATION
     labels = []
     if not objects:

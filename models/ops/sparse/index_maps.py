@@ -42,7 +42,6 @@ __all__ = [
     "build_site_table",
     "site_table",
     "gather_neighbors",
-    "kernel_offsets",
     "submanifold_index_map",
     "conv_index_map",
     "inverse_index_map",
@@ -156,13 +155,6 @@ class SiteTable:
 
     def covers(self, low: Triple, high: Triple) -> bool:
         return all(a >= b for a, b in zip(self.low + self.high, low + high))
-
-
-def kernel_offsets(kernel_size: Triple) -> torch.Tensor:
-    """Tap positions ``[K, 3]`` (kz, ky, kx), z-outer and x-inner as in spconv's weight layout."""
-    kz, ky, kx = kernel_size
-    grid = torch.meshgrid(torch.arange(kz), torch.arange(ky), torch.arange(kx), indexing="ij")
-    return torch.stack(grid, dim=-1).reshape(-1, 3)
 
 
 _INT16_IDS = 1 << 16  # column ids an int16 table holds, stored shifted by half of that
