@@ -28,8 +28,14 @@ def bilinear(image: np.ndarray, y: float, x: float) -> float:
     return value
 
 
+def pair(value) -> tuple[int, int]:
+    return (value, value) if isinstance(value, int) else tuple(value)
+
+
 def expected_fn(x, offset, weight, bias, stride, padding, dilation, mask):
-    """The definition, one sample at a time, in float64."""
+    """The definition, one sample at a time, in float64. ``stride``, ``padding``, ``dilation``: an int or
+    ``(y, x)``."""
+    (stride_y, stride_x), (pad_y, pad_x), (dil_y, dil_x) = pair(stride), pair(padding), pair(dilation)
     x, offset, weight = (t.double().numpy() for t in (x, offset, weight))
     mask = None if mask is None else mask.double().numpy()
     batch, channels, height, width = x.shape
@@ -49,8 +55,8 @@ def expected_fn(x, offset, weight, bias, stride, padding, dilation, mask):
                         for wo in range(out_w):
                             dy = offset[b, 2 * (g * taps + k), ho, wo]
                             dx = offset[b, 2 * (g * taps + k) + 1, ho, wo]
-                            y = ho * stride - padding + i * dilation + dy
-                            xx = wo * stride - padding + j * dilation + dx
+                            y = ho * stride_y - pad_y + i * dil_y + dy
+                            xx = wo * stride_x - pad_x + j * dil_x + dx
                             v = bilinear(x[b, c], y, xx)
                             if mask is not None:
                                 v *= mask[b, g * taps + k, ho, wo]
@@ -69,12 +75,13 @@ def expected_fn(x, offset, weight, bias, stride, padding, dilation, mask):
 def make_case(seed, kind, groups=1, offset_groups=1, stride=1, padding=1, dilation=1, modulated=True,
               batch=2, channels=4, height=6, width=5, out_channels=6, kernel=3):
     gen = torch.Generator().manual_seed(seed)
+    (kh, kw), (sy, sx), (py, px), (dy, dx) = pair(kernel), pair(stride), pair(padding), pair(dilation)
     x = torch.randn(batch, channels, height, width, generator=gen)
-    weight = torch.randn(out_channels, channels // groups, kernel, kernel, generator=gen)
+    weight = torch.randn(out_channels, channels // groups, kh, kw, generator=gen)
     bias = torch.randn(out_channels, generator=gen)
-    out_h = (height + 2 * padding - dilation * (kernel - 1) - 1) // stride + 1
-    out_w = (width + 2 * padding - dilation * (kernel - 1) - 1) // stride + 1
-    shape = (batch, 2 * offset_groups * kernel * kernel, out_h, out_w)
+    out_h = (height + 2 * py - dy * (kh - 1) - 1) // sy + 1
+    out_w = (width + 2 * px - dx * (kw - 1) - 1) // sx + 1
+    shape = (batch, 2 * offset_groups * kh * kw, out_h, out_w)
     if kind == "fractional":
         offset = 1.5 * torch.randn(shape, generator=gen)
     elif kind == "integer":
@@ -83,7 +90,7 @@ def make_case(seed, kind, groups=1, offset_groups=1, stride=1, padding=1, dilati
         offset = torch.randn(shape, generator=gen) * 0.5
         far = torch.rand(shape, generator=gen) < 0.5
         offset[far] = 40.0 * torch.sign(torch.randn(int(far.sum()), generator=gen))
-    mask = torch.rand(batch, offset_groups * kernel * kernel, out_h, out_w, generator=gen) if modulated else None
+    mask = torch.rand(batch, offset_groups * kh * kw, out_h, out_w, generator=gen) if modulated else None
     return x, offset, weight, bias, stride, padding, dilation, mask
 
 
@@ -92,6 +99,9 @@ CASES = [
     dict(kind="fractional", modulated=False), dict(kind="far", modulated=False),
     dict(kind="fractional", stride=2, padding=0), dict(kind="fractional", dilation=2, padding=2),
     dict(kind="fractional", groups=2, offset_groups=2), dict(kind="integer", offset_groups=2),
+    # Each axis its own: a rule that reads one axis's setting for the other fails one of these.
+    dict(kind="fractional", dilation=(1, 2), padding=(1, 2)), dict(kind="fractional", dilation=(2, 1), padding=(2, 1)),
+    dict(kind="fractional", stride=(2, 1), padding=(0, 1)), dict(kind="fractional", kernel=(3, 1), padding=(1, 0)),
 ]
 
 
@@ -109,9 +119,10 @@ def onnxruntime_deform_conv(x, offset, weight, bias, stride, padding, dilation, 
     if mask is None:
         mask = torch.ones(offset.shape[0], offset.shape[1] // 2, *offset.shape[2:])
     names = ["X", "W", "offset", "B", "mask"]
+    (pad_y, pad_x) = pair(padding)
     node = helper.make_node("DeformConv", names, ["Y"], kernel_shape=list(weight.shape[2:]),
-                            strides=[stride, stride], pads=[padding] * 4, dilations=[dilation, dilation],
-                            group=groups, offset_group=offset_groups)
+                            strides=list(pair(stride)), pads=[pad_y, pad_x, pad_y, pad_x],
+                            dilations=list(pair(dilation)), group=groups, offset_group=offset_groups)
     inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in names]
     graph = helper.make_graph([node], "deform", inputs, [helper.make_tensor_value_info("Y", TensorProto.FLOAT, None)])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 19)])

@@ -339,3 +339,20 @@ def test_real_pair_flops_are_the_pairs_spconv_executes(kitti_dir):
             layers += 1
     assert layers == 12 and expected > 0
     assert sparse_pair_flops(model, points) == expected
+
+
+def test_shared_site_table_has_the_margins_asked_for_on_each_side():
+    """A level's tables are shared by its convolutions; one added for margins ``low`` / ``high`` covers both (no
+    convolution of spconv's geometry asks for more above than below, so this pins the table's own contract), and
+    every offset lookup within them gives the row of the site there, or ``N`` past the grid, against a dict."""
+    shape = [5, 6, 7]
+    indices = clustered_indices(np.random.default_rng(7), shape, 40, batch_size=1)
+    tables: list = [index_maps.build_site_table(torch.from_numpy(indices), shape, 1, (1, 1, 1), (1, 1, 1))]
+    table = index_maps.site_table(tables, torch.from_numpy(indices), shape, 1, (0, 0, 0), (2, 3, 2))
+    assert table.covers((0, 0, 0), (2, 3, 2)) and len(tables) == 2
+    taps = ((0, 1, 2), (0, 1, 2, 3), (0, 1, 2))
+    rows = index_maps.gather_neighbors(table, torch.from_numpy(indices), (0, 0, 0), taps).numpy()
+    where = {tuple(site): row for row, site in enumerate(indices.tolist())}
+    expected = [[where.get((b, z + tz, y + ty, x + tx), len(indices)) for tz in taps[0] for ty in taps[1]
+                 for tx in taps[2]] for b, z, y, x in indices.tolist()]
+    np.testing.assert_array_equal(rows, expected)
