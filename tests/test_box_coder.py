@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -55,6 +57,22 @@ def test_direction_resolves_heading_across_the_wrap(yaw):
     for regressed in (true, true + math.pi, true - math.pi):  # the ambiguous regressions
         decoded = apply_direction(regressed, direction_bin, bins, offset, limit)
         assert math.isclose(math.remainder(float(decoded - true), 2 * math.pi), 0.0, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize("bins", [2, 3, 4])
+def test_direction_bin_adds_whole_periods_from_the_offset(bins):
+    """OpenPCDet's decoding, value for value (not modulo a turn): the regressed yaw wrapped into the period above
+    ``dir_offset - limit * period``, plus ``bin`` periods."""
+    offset, limit = 0.78539, 0.0
+    period = 2 * math.pi / bins
+    yaw = torch.tensor([-3.0, -0.5, 0.0, 0.9, 2.5, 6.0], dtype=torch.float64)
+    for direction_bin in range(bins):
+        decoded = apply_direction(yaw, torch.full((6,), direction_bin), bins, offset, limit)
+        expected = [(y - offset) - math.floor((y - offset) / period + limit) * period + offset
+                    + period * direction_bin for y in yaw.tolist()]
+        np.testing.assert_allclose(decoded.numpy(), expected, rtol=0, atol=1e-12)
+        assert ((decoded >= offset + direction_bin * period - 1e-12)
+                & (decoded < offset + (direction_bin + 1) * period)).all()
 
 
 def test_limit_period():

@@ -87,6 +87,15 @@ def test_tied_scores_give_the_same_result_in_any_input_order():
         assert sorted(perm[kept].tolist()) == sorted(reference.tolist())
 
 
+def test_tied_scores_keep_the_box_of_smallest_x_then_smallest_y():
+    """Of overlapping boxes of one score, the one kept is the first by x, then by y (the rule both runtimes'
+    outputs are sorted by): here the order by y alone would keep another box."""
+    boxes = np.array([[1.0, 0.0, 0, 4, 2, 1.5, 0], [0.5, 0.4, 0, 4, 2, 1.5, 0], [0.5, 0.3, 0, 4, 2, 1.5, 0]])
+    scores = np.full(3, 0.7)
+    assert rotated_nms(boxes, scores, 0.1).tolist() == [2]  # x 0.5 (two boxes), then y 0.3
+    assert rotated_nms(boxes[:2], scores[:2], 0.1).tolist() == [1]  # by y alone it would be box 0
+
+
 def test_grouped_nms_suppresses_within_groups_only():
     box = np.array([[0.0, 0, 0, 4, 2, 1.5, 0]])
     boxes = np.repeat(box, 3, axis=0)  # three identical boxes
