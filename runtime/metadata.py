@@ -36,6 +36,11 @@ class ModelMetadata:
         return len(self.point_columns)
 
     @property
+    def box_size(self) -> int:
+        """Values per box: 7 (x, y, z, l, w, h, yaw), or 9 with the velocity vx, vy (a head that predicts it)."""
+        return 9 if "vel" in self.config.get("head", {}).get("head_order", ()) else 7
+
+    @property
     def post(self) -> PostProcessing:
         operating = self.operating_threshold["value"] if self.operating_threshold else None
         return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections,

@@ -1,4 +1,5 @@
-"""The HTTP API's app factory: ``POST /detect`` and health, readiness, metrics and model endpoints.
+"""The HTTP API's app factory: ``POST /detect``, health, readiness, metrics and model endpoints, and the Open
+Inference Protocol (KServe V2) under ``/v2``.
 
 A thin app: the onnxruntime session is created once in the lifespan (or handed in, already checked, by
 ``tadp serve``), warmed up, shared by all requests and run in a worker thread. Routes live in
@@ -22,7 +23,7 @@ from .deps import AppState
 from .errors import install_error_handlers
 from .metrics import Metrics
 from .middleware import install_guard
-from .routes import detect_router, health_router, model_router
+from .routes import detect_router, health_router, model_router, open_inference_router
 from .settings import Settings
 
 __all__ = ["create_app"]
@@ -53,6 +54,6 @@ def create_app(settings: Settings | None = None, detector: Detector | None = Non
     app.state.tadp = state
     install_error_handlers(app, state.metrics)
     install_guard(app, state)
-    for router in (health_router, model_router, detect_router):
+    for router in (health_router, model_router, detect_router, open_inference_router):
         app.include_router(router)
     return app

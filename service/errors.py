@@ -1,4 +1,5 @@
-"""The service's one error shape, ``{"error": {"code", "message"}}``, and the handlers that produce it.
+"""The service's error shapes and the handlers that produce them: ``{"error": {"code", "message"}}``, and under
+``/v2`` the Open Inference Protocol's ``{"error": "message"}`` (the code is still counted in the metrics).
 
 Every rejection is a 4xx with a message that says what was wrong; a 500 carries only the stable code
 ``internal`` (never a path or a trace) and is counted in the metrics."""
@@ -14,12 +15,14 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .metrics import Metrics
 
-__all__ = ["ApiError", "ClientGone", "error_response", "internal_error", "install_error_handlers",
-           "CLIENT_CLOSED_REQUEST"]
+__all__ = ["ApiError", "ClientGone", "error_response", "error_response_for", "internal_error",
+           "install_error_handlers", "CLIENT_CLOSED_REQUEST", "OPEN_INFERENCE_PREFIX"]
 
 log = logging.getLogger("tadp.service")
 # nginx's status for "the client closed the connection before the answer": nobody reads the response.
 CLIENT_CLOSED_REQUEST = 499
+# The Open Inference Protocol's routes (tadp.service.routes.open_inference), which answer errors in its shape.
+OPEN_INFERENCE_PREFIX = "/v2"
 
 
 class ApiError(Exception):
@@ -36,11 +39,23 @@ def error_response(status: int, code: str, message: str, headers: dict | None = 
     return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
 
 
+def is_open_inference(path: str) -> bool:
+    return path == OPEN_INFERENCE_PREFIX or path.startswith(OPEN_INFERENCE_PREFIX + "/")
+
+
+def error_response_for(request: Request, status: int, code: str, message: str,
+                       headers: dict | None = None) -> JSONResponse:
+    """The error in the shape of the API ``request`` went to."""
+    if is_open_inference(request.url.path):
+        return JSONResponse({"error": message}, status_code=status, headers=headers)
+    return error_response(status, code, message, headers)
+
+
 def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError):
         metrics.errors.labels(exc.code).inc()
-        return error_response(exc.status, exc.code, exc.message, exc.headers)
+        return error_response_for(request, exc.status, exc.code, exc.message, exc.headers)
 
     @app.exception_handler(ClientGone)
     async def client_gone(request: Request, exc: ClientGone):
@@ -53,11 +68,11 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
     async def validation_error(request: Request, exc: RequestValidationError):
         fields = "; ".join(f"{'.'.join(str(p) for p in e['loc'][1:])}: {e['msg']}" for e in exc.errors())
         metrics.errors.labels("bad_parameter").inc()
-        return error_response(422, "bad_parameter", fields or "invalid request")
+        return error_response_for(request, 422, "bad_parameter", fields or "invalid request")
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException):
-        return error_response(exc.status_code, "http_error", str(exc.detail))
+        return error_response_for(request, exc.status_code, "http_error", str(exc.detail))
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception):  # the last resort: see internal_error
@@ -73,4 +88,4 @@ def internal_error(request: Request, exc: Exception, metrics: Metrics) -> JSONRe
     metrics.errors.labels("internal").inc()
     log.error("internal error on %s: %s: %s", request.url.path, type(exc).__name__,
               (str(exc).strip().splitlines() or [""])[0][:500])
-    return error_response(500, "internal", "internal error")
+    return error_response_for(request, 500, "internal", "internal error")

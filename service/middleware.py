@@ -11,11 +11,16 @@ import time
 from fastapi import FastAPI, Request
 
 from .deps import AppState
-from .errors import error_response, internal_error
+from .errors import error_response_for, internal_error, is_open_inference
 
-__all__ = ["install_guard", "EXEMPT"]
+__all__ = ["install_guard", "EXEMPT", "is_exempt"]
 
 EXEMPT = {"/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc", "/docs/oauth2-redirect"}
+
+
+def is_exempt(path: str) -> bool:
+    """Health, readiness, metrics, the docs, and every Open Inference Protocol route but inference."""
+    return path in EXEMPT or (is_open_inference(path) and not path.endswith("/infer"))
 
 
 def route_label(app: FastAPI, request: Request) -> str:
@@ -40,12 +45,13 @@ def install_guard(app: FastAPI, state: AppState) -> None:
     @app.middleware("http")
     async def guard(request: Request, call_next):
         start = time.perf_counter()
-        if request.url.path in EXEMPT:
+        if is_exempt(request.url.path):
             response = await answer(request, call_next)
         elif state.in_flight >= settings.max_concurrency:
             metrics.errors.labels("busy").inc()
-            response = error_response(503, "busy", f"{settings.max_concurrency} requests in progress; retry shortly",
-                                      {"Retry-After": "1"})
+            response = error_response_for(request, 503, "busy",
+                                          f"{settings.max_concurrency} requests in progress; retry shortly",
+                                          {"Retry-After": "1"})
         else:
             state.in_flight += 1
             metrics.in_flight.inc()

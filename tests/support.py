@@ -5,6 +5,7 @@ The grid is written from the paper (0.05 x 0.05 x 0.1 m voxels over [0, 70.4] x 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -42,3 +43,36 @@ def voxel_indices(points: np.ndarray, batch: int = 0) -> np.ndarray:
     xyz = np.unique(cell[inside], axis=0)
     zyx = xyz[:, ::-1]
     return np.concatenate([np.full((len(zyx), 1), batch), zyx], axis=1).astype(np.int32)
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running_server(model: str, arguments: tuple[str, ...] = (), **settings: str):
+    """A real ``tadp serve`` process on a free loopback port, ready; ``settings`` as ``TADP_*`` variables
+    (``max_points="1000"`` sets ``TADP_MAX_POINTS``). Yields ``(base URL, process)``; stopped after."""
+    import os
+    import subprocess
+    import sys
+
+    from tadp.bench.load import wait_until_ready
+
+    port = free_port()
+    env = dict(os.environ, TADP_MODEL_PATH=str(model), TADP_PORT=str(port), TADP_THREADS="1", TADP_LOG="warning",
+               **{f"TADP_{k.upper()}": str(v) for k, v in settings.items()})
+    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        assert wait_until_ready(base, timeout_s=240), f"tadp serve {' '.join(arguments)} did not become ready"
+        yield base, process
+    finally:
+        process.terminate()
+        process.wait(timeout=120)

@@ -39,21 +39,42 @@ FUZZ = settings(max_examples=BUDGET, deadline=None, derandomize=True, database=N
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
 
 
+# The Open Inference Protocol's routes name the model in the path: generated names only reach the 404 (a few
+# examples show it); the served name and version reach the metadata and the infer body's parsing.
+SERVED = {"model_name": "tadp_lite_kitti_car", "model_version": "1"}
+UNKNOWN_NAME_BUDGET = 20
+
+
 def test_every_operation_answers_as_documented(api_schema):
     operations = [result.ok() for result in api_schema.get_all_operations()]
-    assert {(op.method.upper(), op.path) for op in operations} >= {("POST", "/detect"), ("GET", "/healthz")}
+    assert {(op.method.upper(), op.path) for op in operations} >= {
+        ("POST", "/detect"), ("GET", "/healthz"), ("POST", "/v2/models/{model_name}/infer"), ("GET", "/v2")}
+    runs = []
     for operation in operations:
+        named = "{model_name}" in operation.path
+        runs.append((operation, None, min(BUDGET, UNKNOWN_NAME_BUDGET) if named else BUDGET))
+        if named:  # with the path fixed, a GET has nothing left to vary
+            runs.append((operation, SERVED, BUDGET if operation.method.upper() == "POST" else 3))
+    for operation, path_parameters, budget in runs:
         statuses: Counter = Counter()
 
-        @FUZZ
+        @settings(FUZZ, max_examples=budget)
         @given(case=operation.as_strategy())
         def check(case):
+            if path_parameters:
+                case.path_parameters = {k: path_parameters[k] for k in case.path_parameters}
             response = case.call()
             statuses[f"HTTP {response.status_code}"] += 1
             assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:300])
             case.validate_response(response, checks=CHECKS)
 
         check()
-        FUZZ_REPORT[f"API {operation.method.upper()} {operation.path}"] = statuses
+        path = operation.path
+        if path_parameters:
+            path = path.replace("{model_name}", path_parameters["model_name"]).replace(
+                "{model_version}", path_parameters["model_version"])
+        FUZZ_REPORT[f"API {operation.method.upper()} {path}"] = statuses
         if len(operation.body) or any(True for _ in operation.iter_parameters()):  # else one request is all
-            assert sum(statuses.values()) >= min(BUDGET, 10), statuses  # the budget really ran
+            assert sum(statuses.values()) >= min(budget, 10), statuses  # the budget really ran
+        if path_parameters and operation.path.endswith("/infer"):
+            assert statuses["HTTP 400"] and statuses["HTTP 200"], statuses  # bodies past the parsing, and refused
