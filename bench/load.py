@@ -3,6 +3,7 @@ requests per second and peak resident memory."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["serve_and_load", "compare_services", "wait_until_ready", "resident_mb"]
+__all__ = ["serve_and_load", "compare_services", "wait_until_ready", "resident_mb", "PROTOCOLS"]
 
 
 def wait_until_ready(base: str, timeout_s: float = 120) -> bool:
@@ -40,8 +41,24 @@ def resident_mb(pid: int, field: str = "VmRSS") -> float:
     raise RuntimeError(f"no {field} for process {pid}")
 
 
-def _post_all(base: str, bodies: list[bytes], clients: int) -> list[float]:
-    """``clients`` threads post their share of ``bodies``; latencies in ms."""
+# How a cloud is posted: POST /detect with the raw float32 body, or the Open Inference Protocol's infer with the
+# binary tensor extension both ways (what tritonclient sends with binary_data=True).
+PROTOCOLS = ("detect", "v2")
+
+
+def _request(protocol: str, cloud: np.ndarray, model: str) -> tuple[str, bytes, dict]:
+    if protocol == "detect":
+        return "/detect", cloud.tobytes(), {"Content-Type": "application/octet-stream"}
+    head = json.dumps({"inputs": [{"name": "points", "shape": list(cloud.shape), "datatype": "FP32",
+                                   "parameters": {"binary_data_size": cloud.nbytes}}],
+                       "parameters": {"binary_data_output": True}}).encode()
+    return (f"/v2/models/{model}/infer", head + cloud.astype("<f4").tobytes(),
+            {"Content-Type": "application/octet-stream", "Inference-Header-Content-Length": str(len(head))})
+
+
+def _post_all(base: str, bodies: list, clients: int) -> list[float]:
+    """``clients`` threads post their share of ``bodies`` (raw /detect bodies, or ``(path, body, headers)``);
+    latencies in ms."""
     import httpx
 
     latencies: list[float] = []
@@ -49,8 +66,10 @@ def _post_all(base: str, bodies: list[bytes], clients: int) -> list[float]:
     def client(share):
         with httpx.Client(timeout=300) as c:
             for body in share:
+                path, content, headers = (("/detect", body, {"Content-Type": "application/octet-stream"})
+                                          if isinstance(body, bytes) else body)
                 start = time.perf_counter()
-                r = c.post(base + "/detect", content=body, headers={"Content-Type": "application/octet-stream"})
+                r = c.post(base + path, content=content, headers=headers)
                 latencies.append((time.perf_counter() - start) * 1e3)
                 assert r.status_code == 200, r.text
 
@@ -108,20 +127,32 @@ def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: in
 
 
 def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str, tuple[list[str], int]],
-                     rounds: int = 6) -> dict:
+                     rounds: int = 6, protocols: tuple[str, ...] = ("detect",)) -> dict:
     """Requests/s and p50 latency at 1 and 4 clients, posting every cloud ``rounds`` times, for each named
-    ``tadp serve`` set-up (extra arguments, threads): e.g. ``{"ray 2 x 1": (["--ray", "--replicas", "2"], 1)}``.
-    Each server is started, warmed up with 8 requests, measured and stopped in turn."""
-    bodies = [cloud.tobytes() for cloud in clouds] * rounds
+    ``tadp serve`` set-up (extra arguments, threads): e.g. ``{"ray 2 x 1": (["--ray", "--replicas", "2"], 1)}``,
+    and each of ``protocols`` (:data:`PROTOCOLS`) on the same server, alternated round by round so that a slow
+    spell of the host weighs on both alike. Each server is started, warmed up with 8 requests of each protocol,
+    measured and stopped in turn. Results are keyed ``name`` (``name, v2`` for the Open Inference Protocol)."""
+    import httpx
+
     results = {}
     for name, (arguments, threads) in setups.items():
         with _running_service(onnx_path, threads, arguments) as (base, _):
-            _post_all(base, bodies[:8], 4)
-            row = {}
-            for clients in (1, 4):
-                start = time.perf_counter()
-                latencies = _post_all(base, bodies, clients)
-                row[str(clients)] = {"requests_per_s": len(latencies) / (time.perf_counter() - start),
-                                     "p50_ms": float(np.percentile(latencies, 50))}
-            results[name] = row
+            model = httpx.get(base + "/v1/model", timeout=30).json()["metadata"]["tadp.preset"]
+            requests = {p: [_request(p, cloud, model) for cloud in clouds] for p in protocols}
+            for protocol in protocols:
+                _post_all(base, (requests[protocol] * 8)[:8], 4)
+            latencies = {(p, c): [] for p in protocols for c in (1, 4)}
+            seconds = {(p, c): 0.0 for p in protocols for c in (1, 4)}
+            for _ in range(rounds):
+                for clients in (1, 4):
+                    for protocol in protocols:
+                        start = time.perf_counter()
+                        latencies[protocol, clients] += _post_all(base, requests[protocol], clients)
+                        seconds[protocol, clients] += time.perf_counter() - start
+            for protocol in protocols:
+                results[name if protocol == "detect" else f"{name}, {protocol}"] = {
+                    str(c): {"requests": len(latencies[protocol, c]),
+                             "requests_per_s": len(latencies[protocol, c]) / seconds[protocol, c],
+                             "p50_ms": float(np.percentile(latencies[protocol, c], 50))} for c in (1, 4)}
     return results

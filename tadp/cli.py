@@ -458,7 +458,9 @@ def _bench_serve(args: argparse.Namespace) -> int:
             threads = max(1, args.threads // replicas)
             setups[f"--ray --replicas {replicas} --threads {threads}"] = (["--ray", "--replicas", str(replicas)],
                                                                            threads)
-    results = compare_services(args.onnx, [read_cloud(p) for p in paths], setups, rounds=args.rounds)
+    protocols = ("detect", "v2") if args.v2 else ("detect",)
+    results = compare_services(args.onnx, [read_cloud(p) for p in paths], setups, rounds=args.rounds,
+                               protocols=protocols)
     print("| | 1 client: req/s, p50 | 4 clients: req/s, p50 |\n|---|---|---|")
     for name, row in results.items():
         print(f"| `{name}` | " + " | ".join(f"{row[c]['requests_per_s']:.2f}, {row[c]['p50_ms']:.0f} ms"
@@ -687,12 +689,16 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(run=_bench)
 
     bench_serve = commands.add_parser(
-        "bench-serve", help="POST /detect throughput of tadp serve against tadp serve --ray, on the real frames")
+        "bench-serve", help="POST /detect (and --v2: Open Inference Protocol) throughput of tadp serve against "
+                            "tadp serve --ray, on the real frames")
     bench_serve.add_argument("--onnx", default=DEFAULT_ONNX)
     bench_serve.add_argument("--threads", type=int, default=2, help="threads in all, shared by a set-up's replicas")
     bench_serve.add_argument("--ray", type=int, action="append", default=None, metavar="REPLICAS",
                              help="also time tadp serve --ray with this many replicas (repeatable)")
     bench_serve.add_argument("--rounds", type=int, default=6, help="each frame is posted this many times")
+    bench_serve.add_argument("--v2", action="store_true",
+                             help="also post each frame to the Open Inference Protocol's infer (binary tensors "
+                                  "both ways) on the same server, alternated with /detect")
     bench_serve.add_argument("--json", default=None)
     bench_serve.set_defaults(run=_bench_serve)
 

@@ -103,15 +103,22 @@ def test_both_gemm_forms_compute_the_sparse_convolution():
 
 
 def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
-    """tadp bench-serve's measurement on the plain service (the Ray set-ups run the same code path): every
-    client count timed, latencies plausible."""
+    """tadp bench-serve's measurement on the plain service (the Ray set-ups run the same code path), /detect and
+    the Open Inference Protocol on the same server: every client count timed over every cloud and round (each
+    request answered 200, or the run fails), and the rate is requests over the time they took."""
     from tadp.bench.load import compare_services
 
     frame = load_frame(kitti_dir, "000008")
-    results = compare_services(str(shipped_onnx[0]), [frame[:5000], frame], {"plain": ([], 1)}, rounds=2)
-    assert set(results) == {"plain"} and set(results["plain"]) == {"1", "4"}
-    for row in results["plain"].values():
-        assert row["requests_per_s"] > 0 and 0 < row["p50_ms"] < 60_000
+    results = compare_services(str(shipped_onnx[0]), [frame[:5000], frame], {"plain": ([], 1)}, rounds=2,
+                               protocols=("detect", "v2"))
+    assert set(results) == {"plain", "plain, v2"}
+    for rows in results.values():
+        assert set(rows) == {"1", "4"}
+        for row in rows.values():
+            assert row["requests"] == 2 * 2  # two clouds, two rounds
+            # one client posts one request at a time: the rate cannot exceed one over the median latency by much
+            assert 0 < row["requests_per_s"] and row["p50_ms"] > 0
+        assert rows["1"]["requests_per_s"] <= 2 * 1000 / rows["1"]["p50_ms"]
 
 
 def test_stage_times_are_the_median_run_without_the_warm_up():

@@ -141,6 +141,9 @@ def _requests(kitti_dir: Path) -> list[tuple[str, str, dict]]:
     npy = io.BytesIO()
     np.save(npy, frame8[:30000])
     calib = (kitti_dir / "calib" / "000008.txt").read_text()
+    v2_head = json.dumps({"inputs": [{"name": "points", "shape": list(frame8.shape), "datatype": "FP32",
+                                      "parameters": {"binary_data_size": frame8.nbytes}}],
+                          "parameters": {"binary_data_output": True}}).encode()
     return [
         ("full sweep", "POST /detect", {"content": frame2.tobytes(), "headers": octet}),
         ("FOV sweep, options", "POST /detect?score_threshold=0.2&max_detections=3",
@@ -164,6 +167,19 @@ def _requests(kitti_dir: Path) -> list[tuple[str, str, dict]]:
         ("health", "GET /healthz", {}),
         ("ready", "GET /readyz", {}),
         ("unknown path", "GET /nowhere", {}),
+        # The Open Inference Protocol's routes are the same app's.
+        ("V2 server", "GET /v2", {}),
+        ("V2 model", "GET /v2/models/tadp_lite_kitti_car", {"headers": key}),
+        ("V2 binary infer", "POST /v2/models/tadp_lite_kitti_car/infer",
+         {"content": v2_head + frame8.tobytes(), "headers": {**key, "Inference-Header-Content-Length": str(len(v2_head))}}),
+        ("V2 JSON infer", "POST /v2/models/tadp_lite_kitti_car/versions/1/infer",
+         {"json": {"id": "7", "inputs": [{"name": "points", "shape": [2000, 4], "datatype": "FP32",
+                                          "data": frame8[:2000].reshape(-1).tolist()}]}, "headers": key}),
+        ("V2 unknown model", "POST /v2/models/second/infer", {"json": {"inputs": []}, "headers": key}),
+        ("V2 wrong datatype", "POST /v2/models/tadp_lite_kitti_car/infer",
+         {"json": {"inputs": [{"name": "points", "shape": [1, 4], "datatype": "INT32", "data": [1, 2, 3, 4]}]},
+          "headers": key}),
+        ("V2 without key", "GET /v2/models/tadp_lite_kitti_car", {}),
     ]
 
 
@@ -188,7 +204,7 @@ def test_the_ray_service_answers_as_the_single_process_service(ray_service, loca
                 _comparable(local_client.request(method, path, **kwargs))
             assert ours == theirs, name
             seen.add(ours[0])
-        assert {200, 401, 404, 413, 415, 422} <= seen
+        assert {200, 400, 401, 404, 413, 415, 422} <= seen
         found = remote.post("/detect", content=load_frame(kitti_dir, "000008").tobytes(),
                             headers={"X-API-Key": API_KEY, "Content-Type": "application/octet-stream"}).json()
         assert found["boxes"], "the shipped model finds boxes on 000008: the comparison above is not of empties"
