@@ -1,8 +1,10 @@
-"""Request bodies: the byte limit (checked while reading, and while inflating gzip), multipart forms, and the
-cloud decoders of :mod:`tadp.core.cloud_formats` behind their media types."""
+"""Request bodies: the byte limit (checked while reading, and while inflating gzip), the upload budget and
+deadlines (:mod:`tadp.service.uploads`), multipart forms, and the cloud decoders of
+:mod:`tadp.core.cloud_formats` behind their media types."""
 
 from __future__ import annotations
 
+import asyncio
 import email.parser
 import email.policy
 import zlib
@@ -17,6 +19,7 @@ from tadp.core import cloud_formats
 from tadp.core.cloud_formats import CloudFormat, CloudFormatError, CloudTooLarge, CloudUnsupported, DecodeLimits
 
 from .errors import ApiError, ClientGone
+from .uploads import UploadPolicy, upload_timeout
 
 __all__ = ["Cloud", "read_body", "read_cloud_request", "MULTIPART"]
 
@@ -31,9 +34,12 @@ class Cloud:
     calib: str | None
 
 
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, inflated if gzip-encoded, refused with 413 as soon as it passes ``limit`` bytes."""
+async def read_body(request: Request, limit: int, policy: UploadPolicy) -> bytes:
+    """The body, inflated if gzip-encoded, refused with 413 as soon as it passes ``limit`` bytes, read under the
+    upload budget and deadlines of ``policy`` (:mod:`tadp.service.uploads`: 503 when the budget is spent, 408
+    when the client is too slow)."""
     declared = request.headers.get("content-length")
+    declared_bytes = None
     if declared is not None:
         try:
             declared_bytes = int(declared)
@@ -45,9 +51,25 @@ async def read_body(request: Request, limit: int) -> bytes:
     if encoding not in ("identity", "gzip"):
         raise ApiError(415, "unsupported_encoding", f"Content-Encoding {encoding!r}: use gzip or none")
     inflater = zlib.decompressobj(16 + zlib.MAX_WBITS) if encoding == "gzip" else None
+    reserve = declared_bytes if declared_bytes is not None and inflater is None else limit
     chunks, size = [], 0
-    try:
-        async for chunk in request.stream():
+    with policy.budget.reserve(reserve):
+        deadline = policy.deadline()
+        stream = request.stream()
+        while True:
+            wait = deadline.wait_s()
+            if wait <= 0:
+                raise upload_timeout(deadline, declared_bytes)
+            try:
+                async with asyncio.timeout(wait):
+                    chunk = await anext(stream)
+            except StopAsyncIteration:
+                break
+            except TimeoutError:
+                raise upload_timeout(deadline, declared_bytes) from None
+            except ClientDisconnect:
+                raise ClientGone() from None
+            deadline.received_chunk(len(chunk))
             if inflater is not None:
                 try:
                     chunk = inflater.decompress(chunk, limit - size + 1)
@@ -59,8 +81,6 @@ async def read_body(request: Request, limit: int) -> bytes:
             if size > limit:
                 raise ApiError(413, "body_too_large", f"body exceeds the limit of {limit} bytes")
             chunks.append(chunk)
-    except ClientDisconnect:
-        raise ClientGone() from None
     if inflater is not None and not inflater.eof and size:
         raise ApiError(400, "bad_gzip", "the gzip body is truncated")
     return b"".join(chunks)
@@ -100,14 +120,14 @@ def _multipart(body: bytes, content_type: str) -> tuple[bytes, CloudFormat, str 
     return cloud, kind, calib
 
 
-async def read_cloud_request(request: Request, limits: DecodeLimits) -> Cloud:
-    """Read, inflate and decode a ``POST /detect`` body by its Content-Type."""
+async def read_cloud_request(request: Request, limits: DecodeLimits, policy: UploadPolicy) -> Cloud:
+    """Read (under ``policy``), inflate and decode a ``POST /detect`` body by its Content-Type."""
     content_type = request.headers.get("content-type", "application/octet-stream")
     media = content_type.split(";")[0].strip().lower()
     kind = cloud_formats.format_for_media_type(media)
     if media != MULTIPART and kind is None:
         raise _unsupported(f"Content-Type {media!r}")
-    body = await read_body(request, limits.max_bytes)
+    body = await read_body(request, limits.max_bytes, policy)
     calib = None
     if media == MULTIPART:
         body, kind, calib = _multipart(body, content_type)

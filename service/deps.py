@@ -4,7 +4,8 @@ detector, the API key."""
 from __future__ import annotations
 
 import hmac
-from dataclasses import dataclass
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
 
 from fastapi import Depends, Request
 
@@ -13,6 +14,7 @@ from tadp.runtime.detector import Detector
 from .errors import ApiError
 from .metrics import Metrics
 from .settings import Settings
+from .uploads import UploadPolicy
 
 __all__ = ["AppState", "get_state", "get_detector", "require_api_key"]
 
@@ -25,7 +27,26 @@ class AppState:
     metrics: Metrics
     detector: Detector | None = None
     ready: bool = False
-    in_flight: int = 0
+    in_flight: int = 0  # inferences running (the slots of settings.max_concurrency)
+    uploads: UploadPolicy = field(init=False)
+
+    def __post_init__(self):
+        self.uploads = UploadPolicy.from_settings(self.settings, self.metrics)
+
+    @asynccontextmanager
+    async def inference_slot(self):
+        """Hold one of ``max_concurrency`` inference slots, taken once the body is read (so a slow upload never
+        holds one); 503 with ``Retry-After`` when all are taken."""
+        limit = self.settings.max_concurrency
+        if self.in_flight >= limit:
+            raise ApiError(503, "busy", f"{limit} requests in progress; retry shortly", {"Retry-After": "1"})
+        self.in_flight += 1
+        self.metrics.in_flight.inc()
+        try:
+            yield
+        finally:
+            self.in_flight -= 1
+            self.metrics.in_flight.dec()
 
 
 def get_state(request: Request) -> AppState:

@@ -16,11 +16,14 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from .metrics import Metrics
 
 __all__ = ["ApiError", "ClientGone", "error_response", "error_response_for", "internal_error",
-           "install_error_handlers", "CLIENT_CLOSED_REQUEST", "OPEN_INFERENCE_PREFIX"]
+           "install_error_handlers", "CLIENT_CLOSED_REQUEST", "OPEN_INFERENCE_PREFIX", "SHUTDOWN_SCOPE_KEY"]
 
 log = logging.getLogger("tadp.service")
 # nginx's status for "the client closed the connection before the answer": nobody reads the response.
 CLIENT_CLOSED_REQUEST = 499
+# Set in a request's scope by tadp.service.connections when the server cut its upload at shutdown (counted there as
+# "shutdown"): the app does not count it again as a client that went away.
+SHUTDOWN_SCOPE_KEY = "tadp.cut_at_shutdown"
 # The Open Inference Protocol's routes (tadp.service.routes.open_inference), which answer errors in its shape.
 OPEN_INFERENCE_PREFIX = "/v2"
 
@@ -59,6 +62,8 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
 
     @app.exception_handler(ClientGone)
     async def client_gone(request: Request, exc: ClientGone):
+        if request.scope.get(SHUTDOWN_SCOPE_KEY):
+            return Response(status_code=503)  # the server answered and closed the connection itself
         metrics.errors.labels("client_disconnect").inc()
         log.info("client %s disconnected during the upload of %s", request.client.host if request.client else "?",
                  request.url.path)

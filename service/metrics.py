@@ -16,4 +16,7 @@ class Metrics:
         self.points = Histogram("tadp_points_per_request", "points per detect request", registry=self.registry,
                                 buckets=(0, 1e3, 1e4, 3e4, 6e4, 1.2e5, 2.5e5, 5e5, 1e6, 2e6))
         self.errors = Counter("tadp_errors_total", "rejected requests by cause", ["cause"], registry=self.registry)
-        self.in_flight = Gauge("tadp_in_flight", "detect requests being processed", registry=self.registry)
+        self.in_flight = Gauge("tadp_in_flight", "inferences running", registry=self.registry)
+        self.uploads = Gauge("tadp_uploads", "request bodies being read", registry=self.registry)
+        self.upload_reserved = Gauge("tadp_upload_reserved_bytes", "bytes reserved by the bodies being read",
+                                     registry=self.registry)

@@ -1,8 +1,10 @@
-"""Concurrency limit and request metrics, around every request.
+"""Request metrics around every request, and the last answer to an unexpected failure.
 
 Metric labels are the matched route's path template (a new route is labelled by its own path, unknown
-paths as "other"); health, readiness, metrics and the docs are exempt from the concurrency limit. An
-unexpected failure in any route is answered here as the JSON 500 ``internal``."""
+paths as "other"). An unexpected failure in any route is answered here as the JSON 500 ``internal``. The
+concurrency limit is not here: a route takes an inference slot once its body is read
+(:meth:`tadp.service.deps.AppState.inference_slot`), so health, readiness, metrics and metadata never wait on
+one."""
 
 from __future__ import annotations
 
@@ -11,16 +13,9 @@ import time
 from fastapi import FastAPI, Request
 
 from .deps import AppState
-from .errors import error_response_for, internal_error, is_open_inference
+from .errors import internal_error
 
-__all__ = ["install_guard", "EXEMPT", "is_exempt"]
-
-EXEMPT = {"/healthz", "/readyz", "/metrics", "/docs", "/openapi.json", "/redoc", "/docs/oauth2-redirect"}
-
-
-def is_exempt(path: str) -> bool:
-    """Health, readiness, metrics, the docs, and every Open Inference Protocol route but inference."""
-    return path in EXEMPT or (is_open_inference(path) and not path.endswith("/infer"))
+__all__ = ["install_guard"]
 
 
 def route_label(app: FastAPI, request: Request) -> str:
@@ -34,7 +29,7 @@ def route_label(app: FastAPI, request: Request) -> str:
 
 
 def install_guard(app: FastAPI, state: AppState) -> None:
-    metrics, settings = state.metrics, state.settings
+    metrics = state.metrics
 
     async def answer(request: Request, call_next):
         try:
@@ -45,21 +40,7 @@ def install_guard(app: FastAPI, state: AppState) -> None:
     @app.middleware("http")
     async def guard(request: Request, call_next):
         start = time.perf_counter()
-        if is_exempt(request.url.path):
-            response = await answer(request, call_next)
-        elif state.in_flight >= settings.max_concurrency:
-            metrics.errors.labels("busy").inc()
-            response = error_response_for(request, 503, "busy",
-                                          f"{settings.max_concurrency} requests in progress; retry shortly",
-                                          {"Retry-After": "1"})
-        else:
-            state.in_flight += 1
-            metrics.in_flight.inc()
-            try:
-                response = await answer(request, call_next)
-            finally:
-                state.in_flight -= 1
-                metrics.in_flight.dec()
+        response = await answer(request, call_next)
         label = route_label(app, request)
         metrics.requests.labels(label, str(response.status_code)).inc()
         metrics.latency.labels(label).observe(time.perf_counter() - start)

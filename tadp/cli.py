@@ -409,8 +409,15 @@ def _serve(args: argparse.Namespace) -> int:
 
     level = "debug" if args.debug else os.environ.get("TADP_LOG", "info")
     logging.basicConfig(level=level.upper(), format="%(levelname)s %(name)s: %(message)s")
-    uvicorn.run(create_app(settings, detector), host=settings.host, port=settings.port,
-                timeout_graceful_shutdown=settings.graceful_shutdown_s, log_level=level)
+    from tadp.service.connections import bounded_protocol
+
+    app = create_app(settings, detector)
+    errors = app.state.tadp.metrics.errors
+    protocol = bounded_protocol(settings.header_timeout_s, errors.labels("header_timeout").inc,
+                                errors.labels("shutdown").inc)
+    uvicorn.run(app, host=settings.host, port=settings.port, http=protocol,
+                timeout_graceful_shutdown=settings.graceful_shutdown_s, timeout_keep_alive=settings.keep_alive_timeout_s,
+                limit_concurrency=settings.max_connections, log_level=level)
     return 0
 
 

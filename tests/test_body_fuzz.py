@@ -21,11 +21,15 @@ from hypothesis import strategies as st
 from tadp.core.cloud_formats import DecodeLimits
 from tadp.service.body import read_cloud_request
 from tadp.service.errors import ApiError
+from tadp.service.metrics import Metrics
+from tadp.service.settings import Settings
+from tadp.service.uploads import UploadPolicy
 from cloud_samples import CLOUD, valid_files
 from support import FUZZ_REPORT
 from fuzzing import BUDGET, FUZZ, SECONDS, allocation_limit, mutated
 
 LIMITS = DecodeLimits(point_dim=4, max_points=10_000, max_bytes=1 << 20)
+POLICY = UploadPolicy.from_settings(Settings(max_body_bytes=LIMITS.max_bytes), Metrics())  # the service's defaults
 BOUNDARY = "b0undary"
 FILES = valid_files()
 NAMES = {"bin": "cloud.bin", "npy": "cloud.npy", "pcd": "cloud.pcd", "ply": "cloud.ply"}
@@ -64,7 +68,7 @@ def outcome(body: bytes, headers: dict[str, str], cuts: list[int]) -> str:
     start = time.perf_counter()
     tracemalloc.start()
     try:
-        cloud = asyncio.run(read_cloud_request(Request(scope, receive), LIMITS))
+        cloud = asyncio.run(read_cloud_request(Request(scope, receive), LIMITS, POLICY))
     except ApiError as error:
         assert 400 <= error.status < 500, (error.status, error.code, error.message)
         result = f"HTTP {error.status}"

@@ -20,7 +20,7 @@ from ..schemas import DetectResponse, ErrorResponse
 
 router = APIRouter(dependencies=[Depends(require_api_key)])
 
-ERRORS = (400, 401, 413, 415, 422, 503)
+ERRORS = (400, 401, 408, 413, 415, 422, 503)
 
 
 def request_body_doc() -> dict:
@@ -45,7 +45,7 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
     started = time.perf_counter()
     extra = detector.metadata.point_columns[4:]  # what the model reads after x, y, z, intensity
     cloud = await read_cloud_request(request, DecodeLimits(point_dim, settings.max_points, settings.max_body_bytes,
-                                                           extra))
+                                                           extra), state.uploads)
     calib = None
     if cloud.calib is not None:
         try:
@@ -55,7 +55,8 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
                 from None
     state.metrics.points.observe(len(cloud.points))
     decoded = time.perf_counter()
-    result = await run_in_threadpool(detector.detect, cloud.points, score_threshold, nms_iou, max_detections)
+    async with state.inference_slot():
+        result = await run_in_threadpool(detector.detect, cloud.points, score_threshold, nms_iou, max_detections)
     meta = detector.metadata
     return DetectResponse(
         boxes=[{**b.as_dict(), "label": b.name} for b in result.boxes], num_points=result.num_points,

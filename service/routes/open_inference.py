@@ -191,7 +191,7 @@ async def model_version_ready(detector: Detector = Depends(_model_version)):
 
 async def _infer(request: Request, detector: Detector, state: AppState) -> Response:
     settings = state.settings
-    body = await read_body(request, settings.max_body_bytes)
+    body = await read_body(request, settings.max_body_bytes, state.uploads)
     point_input, outputs = tensors(detector)
     try:
         parsed = parse_infer_request(body, request.headers.get(HEADER_LENGTH), point_input, outputs,
@@ -200,8 +200,9 @@ async def _infer(request: Request, detector: Detector, state: AppState) -> Respo
         code = "too_many_points" if error.status == 413 else "bad_infer_request"
         raise ApiError(error.status, code, error.message) from None
     state.metrics.points.observe(len(parsed.points))
-    result = await run_in_threadpool(detector.detect, parsed.points, parsed.parameters.get("score_threshold"),
-                                     parsed.parameters.get("nms_iou"), parsed.parameters.get("max_detections"))
+    async with state.inference_slot():
+        result = await run_in_threadpool(detector.detect, parsed.points, parsed.parameters.get("score_threshold"),
+                                         parsed.parameters.get("nms_iou"), parsed.parameters.get("max_detections"))
     content, headers = infer_response(
         detector.metadata.preset, MODEL_VERSION, parsed,
         {"boxes": result.array, "scores": result.scores, "labels": result.labels},
@@ -234,7 +235,7 @@ INFER_DOC = {"requestBody": {"required": True, "content": {
                                                 "inputs' binary data"}}}}
 INFER_RESPONSES = {200: {"content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
                          "description": "the outputs: JSON, or a JSON header and binary data"},
-                   **_errors(400, 401, 404, 413, 415, 503)}
+                   **_errors(400, 401, 404, 408, 413, 415, 503)}
 
 
 @router.post("/models/{model_name}/infer", response_model=InferResponseBody, responses=INFER_RESPONSES,
