@@ -459,6 +459,13 @@ def _bench_serve(args: argparse.Namespace) -> int:
     paths = _kitti_frames()
     if not paths:
         raise SystemExit("tadp bench-serve: needs the KITTI frames (set TADP_KITTI_DIR)")
+    if args.soak:
+        from tadp.bench import soak
+
+        result = soak.soak(args.onnx, [read_cloud(p) for p in paths], args.soak, clients=args.soak_clients,
+                           slow_clients=args.slow_clients, threads=args.threads)
+        print(soak.write(result, args.json, args.markdown), end="")
+        return 0
     setups = {f"tadp serve, {args.threads} threads": ([], args.threads)}
     if args.ray:
         for replicas in args.ray:
@@ -707,6 +714,13 @@ def build_parser() -> argparse.ArgumentParser:
                              help="also post each frame to the Open Inference Protocol's infer (binary tensors "
                                   "both ways) on the same server, alternated with /detect")
     bench_serve.add_argument("--json", default=None)
+    bench_serve.add_argument("--soak", type=float, default=None, metavar="MINUTES",
+                             help="instead, a soak: mixed real frames, V2 requests, bad bodies and slow clients for "
+                                  "MINUTES, reported per minute (answers by status, p50/p99, RSS and its slope, "
+                                  "open file descriptors, errors by cause)")
+    bench_serve.add_argument("--soak-clients", type=int, default=4, help="normal clients of the soak")
+    bench_serve.add_argument("--slow-clients", type=int, default=4, help="trickling uploads at any time of the soak")
+    bench_serve.add_argument("--markdown", default=None, help="the soak's table, as a file")
     bench_serve.set_defaults(run=_bench_serve)
 
     synth = commands.add_parser("synth", help="write synthetic LiDAR scenes in the KITTI format")
