@@ -1,4 +1,4 @@
-"""``tadp bench``'s report as markdown (the README's performance section)."""
+"""``tadp bench``'s report as markdown (``artifacts/bench.md``)."""
 
 from __future__ import annotations
 

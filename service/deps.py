@@ -39,7 +39,7 @@ class AppState:
         holds one); 503 with ``Retry-After`` when all are taken."""
         limit = self.settings.max_concurrency
         if self.in_flight >= limit:
-            raise ApiError(503, "busy", f"{limit} requests in progress; retry shortly", {"Retry-After": "1"})
+            raise ApiError(503, "busy", f"{limit} inferences in progress; retry shortly", {"Retry-After": "1"})
         self.in_flight += 1
         self.metrics.in_flight.inc()
         try:

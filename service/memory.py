@@ -5,7 +5,7 @@ glibc serves large allocations with mmap (returned on free) only above a thresho
 each time such a block is freed. After a few requests every buffer of a detection is below the raised threshold,
 comes from the heap, and stays resident when freed: the service's RSS grows with the largest mix of concurrent
 clouds it has seen. Fixing the threshold keeps large buffers on mmap. ``make bench`` measures the resident
-memory after rounds of mixed-size requests from 4 clients (the README's figures)."""
+memory after rounds of mixed-size requests from 4 clients."""
 
 from __future__ import annotations
 

@@ -584,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
     export.add_argument("--int8-scope", choices=("sparse", "all"), default="sparse",
                         help="int8: the sparse gather-GEMMs only (default), or the dense 2-D network too (see "
-                             "README: the shipped checkpoint's activation ranges defeat per-tensor int8 there)")
+                             "docs/runtimes.md: the shipped checkpoint's activation ranges defeat per-tensor int8 there)")
     export.add_argument("--choose-threshold-on", default=None, metavar="DIR",
                         help="a held-out split (KITTI format; the synthetic validation frames, never the test "
                              "frames): the F1-best score threshold is recorded as the file's operating threshold")

@@ -347,7 +347,7 @@ def test_hyper_parameters_are_the_papers():
     full = preset("tadp_kitti_car")
     assert full.neck.kernels == (3, 5) and full.neck.pooling_rate == 4
     assert full.head.stack_depth == 4 and full.head.height_attention
-    # Our documented widths (README, "The model"): branches 64 / 128 / 256 unified to 128; P-Stack 64 wide.
+    # Our documented widths (docs/model.md): branches 64 / 128 / 256 unified to 128; P-Stack 64 wide.
     assert full.neck.branch_channels == (64, 128, 256) and full.neck.unified_channels == 128
     assert full.head.stack_channels == 64
     # CIA-SSD's rectification power and OpenPCDet's direction bins.

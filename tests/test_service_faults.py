@@ -36,7 +36,7 @@ def errors_counted(client, cause: str) -> float:
 
 
 def test_the_service_session_returns_memory_after_each_request(served):
-    app, _ = served  # TADP_MEMORY_ARENA defaults to off: steady-state memory follows the load (README figures)
+    app, _ = served  # TADP_MEMORY_ARENA defaults to off: steady-state memory follows the load (make bench measures it)
     assert app.state.tadp.detector.session.get_session_options().enable_cpu_mem_arena is False
     assert Settings(memory_arena=True).memory_arena is True
     code = ("from tadp.service.memory import return_large_buffers_to_the_os as f\n"

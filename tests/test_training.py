@@ -308,7 +308,7 @@ def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
 
     The comparison uses the shipped weights, where resumed training runs: at a random initialisation the
     logits sit near ties and a batch of 8 positives puts bf16's direction loss 7-28 % from fp32's (the
-    from-scratch loss curves are compared over 150 steps in the README); there only finiteness is checked."""
+    from-scratch loss curves are compared by `tadp bench-train`); there only finiteness is checked."""
     from tadp.models import build_model
     from tadp.models.training.losses import LossWeights
     from tadp.models.training.train import dense_channels_last, compute_losses

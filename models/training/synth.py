@@ -30,16 +30,7 @@ from tadp.core.kitti import (Calibration, KittiObject, boxes_2d_from_lidar, came
 __all__ = ["SYNTH_VERSION", "KITTI_CALIBRATION", "generate_frame", "write_dataset", "dataset_marker", "is_current",
            "SceneObject"]
 
-# 2: a car is labelled by the points inside its box as read back from the label file.
-# 3: the azimuth step and the ground's reflectance measured against real KITTI scans (``tadp scan-stats``).
-# 4: hard negatives of a car's size and height (hedges, low walls, fences, street furniture, containers, facade
-#    pillars and bays) and porous foliage, so that clutter is not only walls, poles and solid boxes; parked rows
-#    filled to 5-75 % per street instead of 75 % everywhere.
-# 5: cars as real scans see them: a rounded body inside the label box, mostly dark paint, retro-reflective
-#    plates and lamps, a tapered cabin whose windows let most rays through.
-# 6: each laser's elevation off its nominal angle by a residual calibration error, drawn per frame, so that the
-#    rings do not lie exactly on the surfaces they hit (real cars' bottoms sit 0.12 m above the lowest point near
-#    them, version 5's 0.04).
+# Raised whenever generated frames change; what the generator models: docs/training.md (its history: git log).
 SYNTH_VERSION = "6"
 SENSOR_HEIGHT = 1.73
 MAX_RANGE = 120.0
