@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from onnx import TensorProto, helper, numpy_helper
 
-from .timing import median_ms
+from tadp.core.timing import median_ms
 
 __all__ = ["all_taps_graph", "per_tap_graph", "time_forms"]
 

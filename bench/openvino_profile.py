@@ -3,8 +3,8 @@ node of the graph OpenVINO runs attributed to a row of :data:`tadp.core.stages.S
 
 OpenVINO fuses and renames what it compiles: a node it runs lists the file's nodes it was made of
 (``originalLayersNames``), and a node of its own making (a layout reorder, a constant, a shape computation) takes the
-stage of what feeds it, else of what it feeds, as :func:`tadp.bench.profile.stage_of_optimized_nodes` does for
-onnxruntime. Run it in a spawned process that does no torch compute (see :mod:`tadp.bench.profile`)."""
+stage of what feeds it, else of what it feeds, as :func:`tadp.bench.ort_profile.stage_of_optimized_nodes` does for
+onnxruntime. Run it in a spawned process that does no torch compute (see :mod:`tadp.bench.ort_profile`)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 
 from tadp.core.stages import STAGE_NAMES
 
-from .profile import stage_of_file_nodes
+from .ort_profile import stage_of_file_nodes
 
 __all__ = ["stage_of_compiled_nodes", "openvino_stage_worker"]
 

@@ -23,7 +23,7 @@ from tadp.models.ops.deform_conv import DeformConv2d
 from tadp.models.sparse_backbone import sparse_shape
 
 from .gemm_forms import time_forms
-from .timing import median_ms
+from tadp.core.timing import median_ms
 
 # The paper's KITTI car grid (1408 x 1600 x 40 voxels), taken from its preset.
 KITTI_VOXELS = preset("tadp_kitti_car").voxel

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .timing import best_ms
+from tadp.core.timing import best_ms
 
 __all__ = ["gemm_peak"]
 

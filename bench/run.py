@@ -30,14 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import serve_and_load
+from .service_load import serve_and_load
 from .openvino_profile import openvino_stage_worker
 from .peak import gemm_peak
-from .profile import onnx_worker
+from .ort_profile import onnx_worker
 from .report import to_markdown
 from .runtimes import runtime_worker
 from .spconv_twin import backbone_vs_spconv
-from .timing import median_ms
+from tadp.core.timing import median_ms
 
 __all__ = ["run_benchmark", "to_markdown", "median_ms"]
 

@@ -2,15 +2,15 @@
 
 Files: the float32 export and its int8 QDQ quantization (calibrated on generated scans). Runtimes: onnxruntime
 (f32) and, when installed, OpenVINO at f32 and bf16. Run in a spawned process that does no torch compute (see
-:mod:`tadp.bench.profile`). Per-stage times come from onnxruntime's profiler for the float32 file
-(:mod:`tadp.bench.profile`); OpenVINO and the int8 file are timed end to end.
+:mod:`tadp.bench.ort_profile`). Per-stage times come from onnxruntime's profiler for the float32 file
+(:mod:`tadp.bench.ort_profile`); OpenVINO and the int8 file are timed end to end.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .timing import median_ms
+from tadp.core.timing import median_ms
 
 __all__ = ["RUNTIME_COMBINATIONS", "runtime_worker"]
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import _request, _running_service, resident_mb
+from .service_load import _request, _running_service, resident_mb
 
 __all__ = ["soak", "soak_markdown"]
 

@@ -3,7 +3,7 @@ thread: spconv's CPU kernels give wrong features with more)."""
 
 from __future__ import annotations
 
-from .timing import median_ms
+from tadp.core.timing import median_ms
 
 __all__ = ["spconv_backbone", "backbone_vs_spconv"]
 

@@ -32,7 +32,7 @@ STAGES: tuple[Stage, ...] = (
     # PointPillars' pillar net and scatter take the sparse backbone's place.
     Stage("sparse backbone", ("vfe", "backbone_3d"), ("/sparse/", "sparse_backbone.py", "pillars.py"), ("bev_map",),
           ("bev_map",)),
-    Stage("neck", ("backbone_2d",), ("tfra.py", "msfa.py", "tadp_neck.py", "second_neck.py", "layers.py"),
+    Stage("neck", ("backbone_2d",), ("tfra.py", "msfa.py", "tadp_neck.py", "base_bev_backbone.py", "layers.py"),
           ("neck_features",), ("neck",)),
     Stage("head", ("dense_head",), ("heads.py", "deform_conv.py"),
           ("cls_probs", "box_maps", "dir_maps", "iou_maps"), ("head",)),

@@ -12,7 +12,7 @@ from .config import CenterHeadConfig, DetectorConfig, PillarVFEConfig, SecondNec
 from .detector import SingleStageDetector
 from .heads import TADH, AnchorHeadSingle
 from .pillars import PillarVFE, PointPillarScatter
-from .second_neck import BaseBEVBackbone
+from .base_bev_backbone import BaseBEVBackbone
 from .sparse_backbone import VoxelBackBone8x
 from .tadp_neck import TADPNeck
 from .voxelizer import PillarVoxelizer, Voxelizer

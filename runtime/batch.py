@@ -1,5 +1,6 @@
 """Detection over a folder of point clouds: one JSON (and KITTI label file) per cloud, resumable, failures
-recorded, fanned out over a local process pool or, when asked, Ray Data (:mod:`tadp.runtime.ray_batch`).
+recorded, fanned out by a runner: a local process pool (:class:`LocalRunner`) or Ray Data
+(:class:`tadp.runtime.ray_batch.RayDataRunner`).
 
 The output folder is the job's state. A cloud is done when ``json/<stem>.json`` exists: it is written last and
 atomically (temp file, then rename), after the label file, so an interrupted job leaves no half-written result
@@ -20,13 +21,11 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 from tadp.core.cloud_formats import read_cloud, suffixes
 
-__all__ = ["BatchOptions", "BatchSummary", "cloud_files", "detect_batch", "ENGINES"]
-
-ENGINES = ("local", "ray")
+__all__ = ["BatchOptions", "BatchSummary", "BatchWorker", "LocalRunner", "Runner", "cloud_files", "detect_batch"]
 
 
 @dataclass(frozen=True)
@@ -84,70 +83,104 @@ def _write_atomically(path: Path, text: str) -> None:
     os.replace(partial, path)
 
 
-_DETECTOR = None  # one per worker process, opened by _open_model
+class BatchWorker:
+    """One worker's model, opened once, and the detection of one cloud into the output folder. Both pools run
+    clouds through it: :class:`LocalRunner`'s processes and :class:`tadp.runtime.ray_batch.RayDataRunner`'s
+    actors."""
+
+    def __init__(self, options: BatchOptions):
+        from tadp.runtime.detector import Detector
+
+        self.options = options
+        self.detector = Detector(options.model_path, threads=options.threads, runtime=options.runtime,
+                                 precision=options.precision)
+
+    def detect_one(self, path: str, out_dir: str) -> dict:
+        """Detect one cloud and write its outputs; never raises for a bad cloud (the status says why)."""
+        options = self.options
+        start = time.perf_counter()
+        source, out = Path(path), Path(out_dir)
+        try:
+            extra = tuple(self.detector.backend.point_columns[4:])
+            points = read_cloud(source, point_dim=options.point_dim, extra_columns=extra)
+            result = self.detector.detect(points, options.score_threshold, options.nms_iou, options.max_detections)
+            if options.calib_dir is not None:
+                from tadp.core.kitti import Calibration
+
+                calib = Path(options.calib_dir) / f"{source.stem}.txt"
+                if not calib.is_file():
+                    raise FileNotFoundError(f"no calibration file {calib} for KITTI labels")
+                _write_atomically(out / "label_2" / f"{source.stem}.txt",
+                                  result.kitti_labels(Calibration.from_file(calib)))
+            record = {"file": str(source), "model": str(options.model_path), "num_points": result.num_points,
+                      "num_points_dropped": result.num_points_dropped, "boxes": [b.as_dict() for b in result.boxes]}
+            _write_atomically(out / "json" / f"{source.stem}.json", json.dumps(record, indent=1))
+            return {"file": str(source), "ok": True, "boxes": len(result.array),
+                    "seconds": time.perf_counter() - start}
+        except Exception as error:  # a bad cloud is recorded and the batch goes on
+            return {"file": str(source), "ok": False, "error": type(error).__name__, "message": str(error),
+                    "seconds": time.perf_counter() - start}
 
 
-def _open_model(options: BatchOptions) -> None:
-    global _DETECTOR
-    from tadp.runtime.detector import Detector
-
-    _DETECTOR = Detector(options.model_path, threads=options.threads, runtime=options.runtime,
-                         precision=options.precision)
+_WORKER: BatchWorker | None = None  # one per pool process, opened by its initializer
 
 
-def _detect_one(path: str, out_dir: str, options: BatchOptions) -> dict:
-    """Detect one cloud and write its outputs; never raises for a bad cloud (the status says why)."""
-    start = time.perf_counter()
-    source, out = Path(path), Path(out_dir)
-    try:
-        extra = tuple(_DETECTOR.backend.point_columns[4:])
-        points = read_cloud(source, point_dim=options.point_dim, extra_columns=extra)
-        result = _DETECTOR.detect(points, options.score_threshold, options.nms_iou, options.max_detections)
-        if options.calib_dir is not None:
-            from tadp.core.kitti import Calibration
-
-            calib = Path(options.calib_dir) / f"{source.stem}.txt"
-            if not calib.is_file():
-                raise FileNotFoundError(f"no calibration file {calib} for KITTI labels")
-            _write_atomically(out / "label_2" / f"{source.stem}.txt",
-                              result.kitti_labels(Calibration.from_file(calib)))
-        record = {"file": str(source), "model": str(options.model_path), "num_points": result.num_points,
-                  "num_points_dropped": result.num_points_dropped, "boxes": [b.as_dict() for b in result.boxes]}
-        _write_atomically(out / "json" / f"{source.stem}.json", json.dumps(record, indent=1))
-        return {"file": str(source), "ok": True, "boxes": len(result.array),
-                "seconds": time.perf_counter() - start}
-    except Exception as error:  # a bad cloud is recorded and the batch goes on
-        return {"file": str(source), "ok": False, "error": type(error).__name__, "message": str(error),
-                "seconds": time.perf_counter() - start}
+def _open_pool_worker(options: BatchOptions) -> None:
+    global _WORKER
+    _WORKER = BatchWorker(options)
 
 
-def _run_in_pool(todo: list[Path], out_dir: Path, options: BatchOptions, workers: int,
-                 on_status: Callable[[dict], None]) -> None:
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_open_model,
-                             initargs=(options,)) as pool:
-        futures = {pool.submit(_detect_one, str(p), str(out_dir), options): p for p in todo}
-        for future in as_completed(futures):
-            try:
-                on_status(future.result())
-            except BrokenProcessPool as error:  # a worker died (killed, out of memory): the cloud is recorded
-                on_status({"file": str(futures[future]), "ok": False, "error": "WorkerDied",
-                           "message": f"the worker process detecting it died: {error}"})
+def _pool_detect_one(path: str, out_dir: str) -> dict:
+    return _WORKER.detect_one(path, out_dir)
 
 
-def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptions, workers: int = 1,
-                 overwrite: bool = False, progress: Callable[..., Any] | None = None, engine: str = "local",
-                 ray_address: str | None = None) -> BatchSummary:
+class LocalRunner:
+    """Clouds on this machine: in this process (``workers == 1``) or a pool of ``workers`` spawned processes,
+    each with its own :class:`BatchWorker`."""
+
+    engine = "local"
+
+    def __init__(self, workers: int = 1):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = workers
+
+    def run(self, todo: list[Path], out_dir: Path, options: BatchOptions, on_status: Callable[[dict], None]) -> None:
+        if self.workers == 1:
+            worker = BatchWorker(options)
+            for path in todo:
+                on_status(worker.detect_one(str(path), str(out_dir)))
+            return
+        with ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"), initializer=_open_pool_worker,
+                                 initargs=(options,)) as pool:
+            futures = {pool.submit(_pool_detect_one, str(p), str(out_dir)): p for p in todo}
+            for future in as_completed(futures):
+                try:
+                    on_status(future.result())
+                except BrokenProcessPool as error:  # a worker died (killed, out of memory): the cloud is recorded
+                    on_status({"file": str(futures[future]), "ok": False, "error": "WorkerDied",
+                               "message": f"the worker process detecting it died: {error}"})
+
+
+class Runner(Protocol):
+    """How the clouds are fanned out: :class:`LocalRunner`, or :class:`tadp.runtime.ray_batch.RayDataRunner`."""
+
+    engine: str
+    workers: int
+
+    def run(self, todo: list[Path], out_dir: Path, options: BatchOptions,
+            on_status: Callable[[dict], None]) -> None: ...
+
+
+def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptions, runner: Runner | None = None,
+                 overwrite: bool = False, progress: Callable[..., Any] | None = None) -> BatchSummary:
     """Detect every cloud of ``input_dir`` (see :func:`cloud_files`) into ``out_dir``.
 
-    ``workers``: processes, each with ``options.threads`` threads (1 with the local engine: in this process).
-    ``engine``: ``local`` (a process pool on this machine) or ``ray`` (Ray Data actors,
-    :mod:`tadp.runtime.ray_batch`; on the cluster at ``ray_address``, else a local one). ``overwrite``: detect
-    clouds already done again. ``progress``: called with ``total=`` the clouds to detect, returns a bar with
-    ``update(n)`` and ``close()`` (``tqdm``, or a partial of it)."""
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    if engine not in ENGINES:
-        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    ``runner``: how the clouds are fanned out (default: :class:`LocalRunner` with one worker, in this process;
+    :class:`tadp.runtime.ray_batch.RayDataRunner` for Ray Data actors). ``overwrite``: detect clouds already done
+    again. ``progress``: called with ``total=`` the clouds to detect, returns a bar with ``update(n)`` and
+    ``close()`` (``tqdm``, or a partial of it)."""
+    runner = runner or LocalRunner()
     files = cloud_files(input_dir)
     out = Path(out_dir)
     for sub in ("json", "label_2") if options.calib_dir is not None else ("json",):
@@ -170,23 +203,14 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
 
     start = time.perf_counter()
     if todo:
-        if engine == "ray":
-            from .ray_batch import run_on_ray
-
-            run_on_ray(todo, out, options, workers, on_status, address=ray_address)
-        elif workers == 1:
-            _open_model(options)
-            for path in todo:
-                on_status(_detect_one(str(path), str(out), options))
-        else:
-            _run_in_pool(todo, out, options, workers, on_status)
+        runner.run(todo, out, options, on_status)
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - start
     errors.sort(key=lambda e: e["file"])
     _write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
     summary = BatchSummary(files=len(files), done=counts["done"], skipped=len(done_before), failed=len(errors),
-                           engine=engine, workers=workers, threads_per_worker=options.threads,
+                           engine=runner.engine, workers=runner.workers, threads_per_worker=options.threads,
                            seconds=round(seconds, 3),
                            frames_per_second=round(counts["done"] / seconds, 3) if counts["done"] else 0.0,
                            errors=errors)

@@ -17,18 +17,19 @@ import numpy as np
 
 from . import batch
 
-__all__ = ["run_on_ray"]
+__all__ = ["RayDataRunner", "run_on_ray"]
 
 
 class _CloudWorker:
-    """One Ray Data actor: the model opened once, then a batch of paths in, their status rows out."""
+    """One Ray Data actor: a :class:`~tadp.runtime.batch.BatchWorker` opened once, then a batch of paths in, their
+    status rows out."""
 
     def __init__(self, out_dir: str, options: batch.BatchOptions):
-        batch._open_model(options)
-        self.out_dir, self.options = out_dir, options
+        self.worker = batch.BatchWorker(options)
+        self.out_dir = out_dir
 
     def __call__(self, rows: dict) -> dict:
-        statuses = [batch._detect_one(str(path), self.out_dir, self.options) for path in rows["file"]]
+        statuses = [self.worker.detect_one(str(path), self.out_dir) for path in rows["file"]]
         # One JSON string per cloud: the status's keys differ between success and failure.
         return {"status": np.array([json.dumps(s) for s in statuses], dtype=object)}
 
@@ -66,3 +67,19 @@ def run_on_ray(todo: list[Path], out_dir: Path, options: batch.BatchOptions, wor
     finally:
         if opened_here:
             ray.shutdown()
+
+
+class RayDataRunner:
+    """:func:`tadp.runtime.batch.detect_batch`'s runner on Ray Data: ``workers`` actors on the cluster at
+    ``address`` (None: a local one for the call)."""
+
+    engine = "ray"
+
+    def __init__(self, workers: int = 1, address: str | None = None):
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers, self.address = workers, address
+
+    def run(self, todo: list[Path], out_dir: Path, options: batch.BatchOptions,
+            on_status: Callable[[dict], None]) -> None:
+        run_on_ray(todo, out_dir, options, self.workers, on_status, address=self.address)

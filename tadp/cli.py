@@ -453,7 +453,7 @@ def _bench_serve(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from tadp.bench.load import compare_services
+    from tadp.bench.service_load import compare_services
     from tadp.core.cloud_formats import read_cloud
 
     paths = _kitti_frames()

@@ -13,7 +13,7 @@ __all__ = ["main"]
 
 
 def main(args) -> int:
-    from tadp.runtime.batch import BatchOptions, detect_batch
+    from tadp.runtime.batch import BatchOptions, LocalRunner, detect_batch
 
     if not Path(args.onnx).exists():
         raise SystemExit(f"tadp detect-batch: {args.onnx} does not exist; run `make export` or pass --onnx")
@@ -50,8 +50,14 @@ def main(args) -> int:
 
         progress = partial(tqdm, desc="detect-batch", unit="cloud")
     try:
-        summary = detect_batch(args.input_dir, args.out, options, workers=workers, overwrite=args.overwrite,
-                               progress=progress, engine="ray" if args.ray else "local", ray_address=args.address)
+        if args.ray:
+            from tadp.runtime.ray_batch import RayDataRunner
+
+            runner = RayDataRunner(workers, args.address)
+        else:
+            runner = LocalRunner(workers)
+        summary = detect_batch(args.input_dir, args.out, options, runner, overwrite=args.overwrite,
+                               progress=progress)
     except (NotADirectoryError, ValueError) as error:
         raise SystemExit(f"tadp detect-batch: {error}") from None
     report = summary.as_dict()

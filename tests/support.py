@@ -62,7 +62,7 @@ def running_server(model: str, arguments: tuple[str, ...] = (), **settings: str)
     import subprocess
     import sys
 
-    from tadp.bench.load import wait_until_ready
+    from tadp.bench.service_load import wait_until_ready
 
     port = free_port()
     env = dict(os.environ, TADP_MODEL_PATH=str(model), TADP_PORT=str(port), TADP_THREADS="1", TADP_LOG="warning",

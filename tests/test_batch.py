@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tadp.core.kitti import Calibration, read_points
-from tadp.runtime.batch import BatchOptions, cloud_files, detect_batch
+from tadp.runtime.batch import BatchOptions, LocalRunner, cloud_files, detect_batch
 from tadp.runtime.detector import Detector
 
 FRAMES = ("000002", "000008")
@@ -37,7 +37,7 @@ def _json(out: Path, stem: str) -> dict:
 
 def test_pool_matches_the_in_process_detector_and_records_the_bad_file(shipped_onnx, cloud_dir, tmp_path):
     out = tmp_path / "out"
-    summary = detect_batch(cloud_dir, out, BatchOptions(str(shipped_onnx[0]), threads=1), workers=2)
+    summary = detect_batch(cloud_dir, out, BatchOptions(str(shipped_onnx[0]), threads=1), LocalRunner(2))
     assert [p.name for p in cloud_files(cloud_dir)] == ["000002.bin", "000008.bin", "cropped.npy", "truncated.bin"]
     assert (summary.files, summary.done, summary.skipped, summary.failed) == (4, 3, 0, 1)
     assert summary.frames_per_second > 0

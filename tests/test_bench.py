@@ -106,7 +106,7 @@ def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
     """tadp bench-serve's measurement on the plain service (the Ray set-ups run the same code path), /detect and
     the Open Inference Protocol on the same server: every client count timed over every cloud and round (each
     request answered 200, or the run fails), and the rate is requests over the time they took."""
-    from tadp.bench.load import compare_services
+    from tadp.bench.service_load import compare_services
 
     frame = load_frame(kitti_dir, "000008")
     results = compare_services(str(shipped_onnx[0]), [frame[:5000], frame], {"plain": ([], 1)}, rounds=2,
@@ -124,7 +124,7 @@ def test_service_comparison_times_each_setup(shipped_onnx, kitti_dir):
 def test_stage_times_are_the_median_run_without_the_warm_up():
     """Each stage's time is its median over the timed runs: the warm-up run does not count, and one run caught in
     a slow spell does not move the result (the mean would: 10 -> 40 ms here)."""
-    from tadp.bench.profile import nodes_time, stage_times
+    from tadp.bench.ort_profile import nodes_time, stage_times
 
     def run(start: float) -> dict:
         return {"cat": "Session", "name": "model_run", "ts": start, "dur": 90}
@@ -155,7 +155,7 @@ def test_stages_cut_out_of_the_graph_chain_back_into_it(shipped_onnx, kitti_dir)
     exported with a generated cloud)."""
     import onnx
 
-    from tadp.bench.profile import _stage_of_cut_nodes, stage_cuts, stage_subgraphs
+    from tadp.bench.ort_profile import _stage_of_cut_nodes, stage_cuts, stage_subgraphs
     from tadp.runtime.session import create_session
 
     path = shipped_onnx[0].with_suffix(".unsimplified.onnx")

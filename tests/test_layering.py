@@ -101,3 +101,69 @@ def test_a_forbidden_import_is_named_with_its_file_and_line(tmp_path):
         "runtime/bad.py:6: imports tadp.models.build (runtime/ must not import tadp.models)",
         "models/ok.py:2: imports tadp.runtime (models/ must not import tadp.runtime)",
     }
+
+
+def _module_name(path: Path, root: Path) -> str:
+    relative = path.relative_to(root)
+    parts = [ROOMS[relative.parts[0]], *relative.parts[1:-1]]
+    if path.name != "__init__.py":
+        parts.append(path.stem)
+    return ".".join(parts)
+
+
+def import_cycles(root: Path) -> list[list[str]]:
+    """Cycles among the project's modules (lazy imports included; a package's ``__init__`` left out, since its
+    submodules are imported through it by definition), each as the modules around it, sorted."""
+    files = {_module_name(p, root): p for room in ROOMS for p in sorted((root / room).rglob("*.py"))}
+    modules = {name for name, path in files.items() if path.name != "__init__.py"}
+    edges: dict[str, set[str]] = {name: set() for name in modules}
+    for name in modules:
+        for _, imported in _imports(files[name], root):
+            parts = imported.split(".")
+            target = next((".".join(parts[:k]) for k in range(len(parts), 0, -1) if ".".join(parts[:k]) in modules),
+                          None)
+            if target and target != name:
+                edges[name].add(target)
+    # Tarjan's strongly connected components: a component of more than one module is a cycle.
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for nxt in edges[node]:
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for node in sorted(modules):
+        if node not in index:
+            visit(node)
+    return sorted(cycles)
+
+
+def test_no_module_imports_itself_round_a_circle():
+    cycles = import_cycles(ROOT)
+    assert not cycles, "import cycles (lazy imports included):\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_a_lazy_import_cycle_is_found(tmp_path):
+    (tmp_path / "runtime").mkdir()
+    (tmp_path / "runtime" / "__init__.py").write_text("")
+    (tmp_path / "runtime" / "a.py").write_text("from . import b\n")
+    (tmp_path / "runtime" / "b.py").write_text("def f():\n    from .a import g  # noqa\n")
+    (tmp_path / "runtime" / "c.py").write_text("from tadp.runtime.a import x  # noqa\n")
+    assert import_cycles(tmp_path) == [["tadp.runtime.a", "tadp.runtime.b"]]

@@ -102,7 +102,7 @@ def ray_cluster(tmp_path_factory):
 def ray_service(shipped_onnx, ray_cluster):
     """``tadp serve --ray --replicas 2 --threads 1 --address CLUSTER`` as a real process, its base URL and the
     process; stopped by SIGTERM."""
-    from tadp.bench.load import wait_until_ready
+    from tadp.bench.service_load import wait_until_ready
 
     address, cluster_env = ray_cluster
     port = _free_port()
@@ -319,7 +319,8 @@ def test_scale_out_options_are_checked():
 
 
 def test_detect_batch_on_ray_data_equals_the_local_pool(shipped_onnx, kitti_dir, tmp_path):
-    from tadp.runtime.batch import BatchOptions, detect_batch
+    from tadp.runtime.batch import BatchOptions, LocalRunner, detect_batch
+    from tadp.runtime.ray_batch import RayDataRunner
 
     clouds = tmp_path / "clouds"
     clouds.mkdir()
@@ -328,9 +329,9 @@ def test_detect_batch_on_ray_data_equals_the_local_pool(shipped_onnx, kitti_dir,
     (clouds / "broken.bin").write_bytes(b"\0" * 1001)
     options = BatchOptions(model_path=str(shipped_onnx[0]), threads=1, calib_dir=str(kitti_dir / "calib"))
     options_json = BatchOptions(model_path=str(shipped_onnx[0]), threads=1)
-    local = detect_batch(clouds, tmp_path / "local", options_json, workers=1)
+    local = detect_batch(clouds, tmp_path / "local", options_json, LocalRunner(1))
     # The first run starts (and stops) its own local cluster; the later ones use the session opened here.
-    on_ray = detect_batch(clouds, tmp_path / "ray", options, workers=2, engine="ray")
+    on_ray = detect_batch(clouds, tmp_path / "ray", options, RayDataRunner(2))
     assert not ray.is_initialized()
     assert (on_ray.engine, on_ray.files, on_ray.done, on_ray.failed) == ("ray", 4, 3, 1)
     assert on_ray.errors[0]["error"] == "CloudFormatError" and on_ray.errors[0]["file"].endswith("broken.bin")
@@ -344,11 +345,10 @@ def test_detect_batch_on_ray_data_equals_the_local_pool(shipped_onnx, kitti_dir,
     (tmp_path / "ray" / "json" / "000005.json").unlink()
     ray.init(address="local", include_dashboard=False, log_to_driver=False)
     try:
-        again = detect_batch(clouds, tmp_path / "ray", options, workers=1, engine="ray")
+        again = detect_batch(clouds, tmp_path / "ray", options, RayDataRunner(1))
         assert (again.done, again.skipped, again.failed) == (1, 2, 1)
         with pytest.raises(ValueError, match="reserve"):
-            detect_batch(clouds, tmp_path / "ray", options, workers=(os.cpu_count() or 1) + 1, engine="ray",
-                         overwrite=True)
+            detect_batch(clouds, tmp_path / "ray", options, RayDataRunner((os.cpu_count() or 1) + 1), overwrite=True)
         assert ray.is_initialized()  # the caller's session is left open
     finally:
         ray.shutdown()

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from tadp.bench.load import resident_mb, wait_until_ready
+from tadp.bench.service_load import resident_mb, wait_until_ready
 from tadp.service.app import create_app
 from tadp.service.settings import Settings
 from cloud_samples import lzf_literals, pcd_header

@@ -200,7 +200,7 @@ def test_sigterm_lets_the_request_in_flight_finish_then_refuses_and_exits(shippe
 
     import httpx
 
-    from tadp.bench.load import wait_until_ready
+    from tadp.bench.service_load import wait_until_ready
     from support import load_frame
 
     with socket.socket() as s:
@@ -280,7 +280,7 @@ def trap_server(shipped_onnx, tmp_path_factory):
     """A real ``tadp serve`` process serving the trap model; its base URL and process."""
     import socket
 
-    from tadp.bench.load import wait_until_ready
+    from tadp.bench.service_load import wait_until_ready
 
     path = tmp_path_factory.mktemp("trap") / "trap.onnx"
     _trap_model(str(shipped_onnx[0]), path)
@@ -336,7 +336,7 @@ def test_clients_that_disconnect_mid_upload_leave_no_task_or_memory_behind(trap_
 
     import httpx
 
-    from tadp.bench.load import resident_mb
+    from tadp.bench.service_load import resident_mb
 
     base, process = trap_server
     url = urlparse(base)

@@ -15,7 +15,7 @@ from tadp.models.training.synth import (SYNTH_VERSION, _DIRECTIONS, _cast_box, _
                                          primitive, write_dataset)
 from tadp.core.geometry import bev_overlap
 from tadp.models.training.targets import assign_targets, direction_targets
-from tadp.core.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels
+from tadp.core.kitti import Calibration, camera_to_lidar_boxes, difficulty, labels_text, read_labels
 from support import FRAMES, load_frame
 
 
@@ -66,7 +66,7 @@ def test_dataset_fov_crop_difficulty_and_ignored_classes(kitti_dir):
 def test_generator_is_deterministic_and_its_labels_are_consistent(tmp_path):
     a_points, a_labels = generate_frame(7)
     b_points, b_labels = generate_frame(7)
-    assert np.array_equal(a_points, b_points) and [o.__dict__.keys() for o in a_labels]
+    assert a_labels and np.array_equal(a_points, b_points) and labels_text(a_labels) == labels_text(b_labels)
     assert generate_frame(8)[0].shape != a_points.shape or not np.array_equal(generate_frame(8)[0], a_points)
     write_dataset(tmp_path, 8, seed=3, progress=False)
     dataset = KittiDataset(tmp_path, fov_only=False)

@@ -178,14 +178,15 @@ async def model_version_metadata(detector: Detector = Depends(_model_version)):
 
 
 @router.get("/models/{model_name}/ready", response_model=Ready, responses=_errors(401, 404, 503),
-            dependencies=AUTH, summary="the model is ready")
-async def model_ready(detector: Detector = Depends(_model)):
-    return Ready(ready=True)
+            dependencies=[*AUTH, Depends(_model)], summary="the model is ready")
+async def model_ready():
+    return Ready(ready=True)  # _model answered 404 for another name and 503 while loading
 
 
 @router.get("/models/{model_name}/versions/{model_version}/ready", response_model=Ready,
-            responses=_errors(401, 404, 503), dependencies=AUTH, summary="the model version is ready")
-async def model_version_ready(detector: Detector = Depends(_model_version)):
+            responses=_errors(401, 404, 503), dependencies=[*AUTH, Depends(_model_version)],
+            summary="the model version is ready")
+async def model_version_ready():
     return Ready(ready=True)
 
 

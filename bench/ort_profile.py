@@ -16,7 +16,7 @@ from pathlib import Path
 from tadp.core.stages import STAGE_NAMES, stage_of_stack
 from tadp.runtime.session import create_session
 
-from .timing import median_ms, stage_median_ms
+from tadp.core.timing import median_ms, stage_median_ms
 
 __all__ = ["onnx_worker", "stage_of_file_nodes", "stage_of_optimized_nodes", "stage_times", "nodes_time",
            "stage_cuts", "stage_subgraphs", "GEMM_OPS"]
