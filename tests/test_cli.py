@@ -62,3 +62,28 @@ def test_shares_outside_zero_to_one_are_refused_before_anything_runs(argv, capsy
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
     assert exit_info.value.code == 2 and "must lie in [0, 1]" in capsys.readouterr().err
+
+
+def test_commands_are_registered_by_their_groups_with_the_runtimes_choices():
+    """One module per command group (tadp/cli/), each registering its commands; the runtime and precision choices
+    are the runtime's own."""
+    import argparse
+
+    from tadp import cli
+    from tadp.cli import common
+    from tadp.runtime.detector import PRECISIONS, RUNTIMES
+
+    assert (common.RUNTIMES, common.PRECISIONS) == (RUNTIMES, PRECISIONS)
+    groups = {}
+    for group in cli.GROUPS:
+        commands = argparse.ArgumentParser().add_subparsers()
+        group.register(commands)
+        groups[group.__name__.rsplit(".", 1)[1]] = sorted(commands.choices)
+    assert groups == {"model": ["accuracy", "export", "info", "parity"], "detect": ["detect", "detect-batch", "eval"],
+                      "serve": ["serve"], "train": ["average-weights", "bench-train", "scan-stats", "synth", "train"],
+                      "bench": ["bench", "bench-ops", "bench-serve"]}
+    parser = cli.build_parser()
+    for argv in (["serve"], ["detect", "a.bin"], ["detect-batch", "d", "--out", "o"], ["parity"]):
+        args = parser.parse_args(argv)
+        assert args.runtime in (None, "onnxruntime") and args.precision in (None, "f32")
+    assert parser.parse_args(["info"]).preset == parser.parse_args(["export"]).preset == common.DEFAULT_PRESET

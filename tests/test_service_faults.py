@@ -146,15 +146,15 @@ def test_serve_refuses_a_bad_model_in_one_line(shipped_onnx, tmp_path):
 def test_serve_refuses_openvino_bf16_on_a_cpu_without_bf16_units(shipped_onnx, monkeypatch):
     """OpenVINO would serve such a request in f32 under the name bf16; ``tadp serve`` refuses it at start in
     OpenVINO's words for this CPU (simulated here by the capabilities it reports), not as a bad model file."""
-    from tadp import cli
+    from tadp.cli import serve
     from tadp.runtime import openvino_backend
 
     if not openvino_backend.openvino_available():
         pytest.skip("OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
     monkeypatch.setattr(openvino_backend, "cpu_capabilities", lambda: ["FP32", "INT8"])
     settings = Settings(model_path=str(shipped_onnx[0]), threads=1, runtime="openvino", precision="bf16")
-    with pytest.raises(cli._Refusal) as refusal:
-        cli._load_for_serving(settings, explicit_path=True)
+    with pytest.raises(serve.Refusal) as refusal:
+        serve.load_for_serving(settings, explicit_path=True)
     message = str(refusal.value)
     assert "no bf16 units" in message and "FP32, INT8" in message and "Use precision 'f32'" in message
     assert "cannot load" not in message

@@ -1,0 +1,240 @@
+"""Detection commands: ``detect`` (files in, JSON, KITTI labels and bird's-eye pictures out), ``detect-batch`` (a
+folder, resumable, over a local process pool or Ray Data: :mod:`tadp.runtime.batch`) and ``eval`` (KITTI AP).
+
+Both backends of ``detect`` run through the one pipeline of :mod:`tadp.core.pipeline`; the torch backend (the
+reference on a user's own clouds) is imported only when asked for, and uses the same default weights as
+``tadp export``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from functools import partial
+from pathlib import Path
+
+from .common import DEFAULT_ONNX, DEFAULT_PRESET, add_runtime_options, write_reports
+
+__all__ = ["register"]
+
+
+def _pipeline(args):
+    if args.backend == "torch":
+        from tadp.models.backend import torch_pipeline
+
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        config = getattr(args, "openpcdet_config", None)
+        if config is not None:
+            from tadp.models.build import CheckpointError
+            from tadp.models.openpcdet import OpenPCDetConfigError
+
+            try:
+                return (torch_pipeline(args.preset, args.checkpoint, openpcdet_config=config),
+                        f"torch:{Path(config).name}")
+            except (OpenPCDetConfigError, CheckpointError) as error:
+                raise SystemExit(f"tadp detect: {error}") from None
+        return torch_pipeline(args.preset, args.checkpoint), f"torch:{args.preset}"
+    from tadp.runtime.detector import Detector
+
+    if not Path(args.onnx).exists():
+        raise SystemExit(f"tadp detect: {args.onnx} does not exist; run `make export` or pass --onnx")
+    try:
+        detector = Detector(args.onnx, threads=args.threads, runtime=args.runtime, precision=args.precision)
+    except (ImportError, ValueError) as error:  # openvino not installed; a precision the runtime lacks
+        raise SystemExit(f"tadp detect: {error}") from error
+    return detector, str(args.onnx)
+
+
+def _calibration(calib_path: str | None, cloud: str):
+    from tadp.core.kitti import Calibration
+
+    if calib_path is None:
+        raise SystemExit("tadp detect: --kitti-labels needs --calib (a KITTI calib file, or a folder of them)")
+    calib = Path(calib_path)
+    return Calibration.from_file(calib / f"{Path(cloud).stem}.txt" if calib.is_dir() else calib)
+
+
+def _detect(args: argparse.Namespace) -> int:
+    from tadp.core.cloud_formats import read_cloud
+
+    pipeline, model_name = _pipeline(args)
+    files = args.files
+    iterator = files
+    if len(files) > 1 and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        iterator = tqdm(files, desc="detect", unit="cloud")
+    extra = tuple(getattr(pipeline.backend, "point_columns", ())[4:])  # read after x, y, z, intensity
+    results = []
+    for path in iterator:
+        points = read_cloud(path, point_dim=args.point_dim, extra_columns=extra)
+        result = pipeline.detect(points, args.score_threshold, args.nms_iou, args.max_detections)
+        results.append({"file": str(path), "num_points": result.num_points,
+                        "num_points_dropped": result.num_points_dropped,
+                        "boxes": [b.as_dict() for b in result.boxes]})
+        if args.kitti_labels:
+            out = Path(args.kitti_labels)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{Path(path).stem}.txt").write_text(result.kitti_labels(_calibration(args.calib, path)))
+        if args.png:
+            from tadp.core.pictures import draw_bev
+
+            out = Path(args.png)
+            out.mkdir(parents=True, exist_ok=True)
+            draw_bev(points, result.boxes, out / f"{Path(path).stem}.png")
+    text = json.dumps({"model": model_name, "backend": pipeline.backend.name, "weights": pipeline.backend.weights,
+                       "precision": getattr(pipeline.backend, "precision", "f32"),
+                       "results": results}, indent=2)
+    if args.json:
+        write_reports((args.json, text))
+    else:
+        print(text)
+    return 0
+
+
+def _detect_batch(args: argparse.Namespace) -> int:
+    from tadp.runtime.batch import BatchOptions, LocalRunner, detect_batch
+
+    if not Path(args.onnx).exists():
+        raise SystemExit(f"tadp detect-batch: {args.onnx} does not exist; run `make export` or pass --onnx")
+    if not Path(args.input_dir).is_dir():
+        raise SystemExit(f"tadp detect-batch: {args.input_dir} is not a folder")
+    if args.address and not args.ray:
+        raise SystemExit("tadp detect-batch: --address needs --ray")
+    if args.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError as error:
+            raise SystemExit(f"tadp detect-batch: --ray needs Ray Data: pip install 'tadp[ray]' ({error})") from None
+    workers = args.workers
+    threads = args.threads or max(1, (os.cpu_count() or 1) // workers)
+    calib = args.calib
+    if calib is None and not args.no_labels:
+        beside = Path(args.input_dir).resolve().parent / "calib"  # KITTI's layout: velodyne/ beside calib/
+        calib = str(beside) if beside.is_dir() else None
+    options = BatchOptions(model_path=str(args.onnx), threads=threads, runtime=args.runtime,
+                           precision=args.precision, point_dim=args.point_dim,
+                           calib_dir=None if args.no_labels else calib, score_threshold=args.score_threshold,
+                           nms_iou=args.nms_iou, max_detections=args.max_detections)
+    try:  # refuse a bad model here, in one line, not once per worker
+        from tadp.runtime.detector import Detector
+
+        Detector(options.model_path, threads=1, runtime=options.runtime, precision=options.precision)
+    except Exception as error:  # the contract's, onnxruntime's and OpenVINO's own errors alike
+        first_line = (str(error).strip().splitlines() or [""])[0][:300]
+        raise SystemExit(f"tadp detect-batch: cannot load {args.onnx} ({type(error).__name__}: {first_line})") \
+            from None
+    progress = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        progress = partial(tqdm, desc="detect-batch", unit="cloud")
+    try:
+        if args.ray:
+            from tadp.runtime.ray_batch import RayDataRunner
+
+            runner = RayDataRunner(workers, args.address)
+        else:
+            runner = LocalRunner(workers)
+        summary = detect_batch(args.input_dir, args.out, options, runner, overwrite=args.overwrite,
+                               progress=progress)
+    except (NotADirectoryError, ValueError) as error:
+        raise SystemExit(f"tadp detect-batch: {error}") from None
+    report = summary.as_dict()
+    report["labels"] = options.calib_dir is not None
+    print(json.dumps(report, indent=1))
+    return 1 if summary.failed else 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.core.evaluation import FrameAnnotations, evaluate_folders, format_table, recall_summary
+    from tadp.core.kitti import read_labels
+
+    classes = tuple(args.classes.split(","))
+    results = evaluate_folders(args.gt, args.pred, classes)
+    print(format_table(results))
+
+    labels = Path(args.gt) / "label_2" if (Path(args.gt) / "label_2").is_dir() else Path(args.gt)
+    frames = sorted(p.stem for p in labels.glob("*.txt"))
+    read = lambda folder, f: FrameAnnotations.from_objects(
+        read_labels(folder / f"{f}.txt") if (folder / f"{f}.txt").exists() else [])
+    summary = recall_summary([read(labels, f) for f in frames], [read(Path(args.pred), f) for f in frames],
+                             classes[0])
+    results["recall_summary"] = summary
+    print(f"{summary['class']}: {summary['found']} of {summary['total']} labelled boxes found at BEV IoU >= "
+          f"{summary['min_iou']}; {summary['false_positives']} false positives")
+    write_reports((args.json, json.dumps(results, indent=2)))
+    return 0
+
+
+def register(commands) -> None:
+    from tadp.core.cloud_formats import FORMATS
+    from tadp.core.cloud_formats import suffixes as format_suffixes
+
+    suffixes = ", ".join(format_suffixes())
+
+    detect = commands.add_parser("detect", help=f"detect objects in point clouds ({suffixes})")
+    detect.add_argument("files", nargs="+", help="; ".join(f"{', '.join(f.suffixes)}: {f.doc}" for f in FORMATS))
+    detect.add_argument("--onnx", default=DEFAULT_ONNX)
+    detect.add_argument("--backend", choices=["onnx", "torch"], default="onnx")
+    add_runtime_options(detect,
+                        runtime_help="onnx backend: the runtime (openvino needs the extra: pip install 'tadp[openvino]')",
+                        precision_help="onnx backend: floating-point arithmetic; bf16 (AMX) with --runtime openvino")
+    detect.add_argument("--preset", default=DEFAULT_PRESET, help="torch backend: the preset")
+    detect.add_argument("--openpcdet-config", default=None, metavar="CFG.yaml",
+                        help="torch backend: an OpenPCDet model config instead of a preset")
+    detect.add_argument("--checkpoint", default=None,
+                        help="torch backend: weights (default: checkpoints/<preset>.safetensors, as tadp export)")
+    detect.add_argument("--threads", type=int, default=None)
+    detect.add_argument("--score-threshold", type=float, default=None)
+    detect.add_argument("--nms-iou", type=float, default=None)
+    detect.add_argument("--max-detections", type=int, default=None)
+    detect.add_argument("--point-dim", type=int, default=4, help=".bin files: float32 values per point")
+    detect.add_argument("--json", default=None, help="write the results here (default: stdout)")
+    detect.add_argument("--kitti-labels", default=None, help="write KITTI label files here (needs --calib)")
+    detect.add_argument("--calib", default=None, help="a KITTI calib file, or a folder of them named as the inputs")
+    detect.add_argument("--png", default=None, help="draw a bird's-eye picture of each cloud here")
+    detect.set_defaults(run=_detect)
+
+
+    batch = commands.add_parser(
+        "detect-batch", help="detect every cloud of a folder: JSON and KITTI labels per file, resumable, in parallel",
+        description="Writes OUT/json/<stem>.json (and OUT/label_2/<stem>.txt with a calibration) per cloud, "
+                    "OUT/errors.jsonl and OUT/summary.json. Clouds already done are skipped; a failing cloud is "
+                    "recorded and the rest go on (exit code 1 if any failed).")
+    batch.add_argument("input_dir", help=f"folder of clouds ({suffixes})")
+    batch.add_argument("--out", required=True, help="output folder (also the job's state, for resuming)")
+    batch.add_argument("--onnx", default=DEFAULT_ONNX)
+    batch.add_argument("--workers", type=int, default=1,
+                       help="processes (or Ray actors with --ray), each with its own session")
+    batch.add_argument("--threads", type=int, default=None, help="threads per worker (default: cores / workers)")
+    add_runtime_options(batch)
+    batch.add_argument("--calib", default=None,
+                       help="folder of KITTI calib files named as the clouds (default: INPUT_DIR/../calib if present)")
+    batch.add_argument("--no-labels", action="store_true", help="JSON only, even where a calib folder is found")
+    batch.add_argument("--overwrite", action="store_true", help="detect clouds already done again")
+    batch.add_argument("--point-dim", type=int, default=4, help=".bin files: float32 values per point")
+    batch.add_argument("--score-threshold", type=float, default=None)
+    batch.add_argument("--nms-iou", type=float, default=None)
+    batch.add_argument("--max-detections", type=int, default=None)
+    batch.add_argument("--ray", action="store_true",
+                       help="fan out with Ray Data (the optional extra: pip install 'tadp[ray]')")
+    batch.add_argument("--address", default=None,
+                       help="with --ray: an existing cluster (auto, HOST:6379, ray://HOST:10001); default: a local "
+                       "one. The folders must be visible to every node")
+    batch.set_defaults(run=_detect_batch)
+
+
+    evaluate = commands.add_parser("eval", help="KITTI AP11 / AP40 (bbox, bev, 3d, aos) of prediction label files")
+    evaluate.add_argument("--gt", required=True, help="folder with label_2/ (or the label files themselves)")
+    evaluate.add_argument("--pred", required=True, help="folder of KITTI label files with scores")
+    evaluate.add_argument("--classes", default="Car")
+    evaluate.add_argument("--json", default=None)
+    evaluate.set_defaults(run=_eval)
