@@ -1,7 +1,7 @@
 """One inference pipeline for every backend: points -> backend -> score threshold -> rotated NMS -> result.
 
 A backend is anything with :class:`Backend`'s interface: the onnxruntime session
-(:class:`tadp.runtime.detector.OnnxBackend`) on the runtime side, the PyTorch model
+(:class:`tadp.runtime.onnx_backend.OnnxBackend`) on the runtime side, the PyTorch model
 (:class:`tadp.models.backend.TorchBackend`) on the model side. Both return the graph's contract, decoded boxes
 before NMS, so everything after that is written once, here.
 """

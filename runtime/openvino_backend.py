@@ -240,7 +240,7 @@ class OpenVinoBackend:
         precision: ``f32`` or ``bf16`` (the floating-point arithmetic; see the module docstring).
     Raises:
         ImportError: OpenVINO is not installed (``pip install 'tadp[openvino]'``).
-        ContractError, ValueError: as :class:`~tadp.runtime.detector.OnnxBackend`; ValueError also for a
+        ContractError, ValueError: as :class:`~tadp.runtime.onnx_backend.OnnxBackend`; ValueError also for a
             precision OpenVINO lacks. OpenVinoCompileError (a ValueError): the CPU plugin cannot compile the
             file at that precision on this CPU.
     """
