@@ -19,13 +19,19 @@ from .labels import lidar_predictions_to_objects
 from .nms import grouped_nms
 from .points import prepare_points
 
-__all__ = ["Box", "PostProcessing", "DetectionResult", "Backend", "Pipeline", "postprocess"]
+__all__ = ["BOX_SCHEMA", "Box", "PostProcessing", "DetectionResult", "Backend", "Pipeline", "postprocess"]
+
+
+# The version of a box's JSON form (:meth:`Box.as_dict`), which every output writes alike: the HTTP response,
+# ``tadp detect`` and ``tadp detect-batch``; each document carries it as ``box_schema``.
+BOX_SCHEMA = 1
 
 
 @dataclass(frozen=True)
 class Box:
     """One detection in the LiDAR frame: centre ``x, y, z`` (m), size ``l, w, h`` (m), heading ``yaw`` (rad),
-    ``score`` and class index ``label`` (``name`` is its class name)."""
+    ``score``, ``label`` (the class name) and ``class_index`` (its index in the model's class names); ``vx, vy``
+    (m/s) where the model predicts velocity, else None."""
 
     x: float
     y: float
@@ -35,13 +41,20 @@ class Box:
     h: float
     yaw: float
     score: float
-    label: int
-    name: str
-    vx: float | None = None  # velocity (m/s), where the model predicts it
+    label: str
+    class_index: int
+    vx: float | None = None
     vy: float | None = None
 
     def as_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if v is not None or k not in ("vx", "vy")}
+        """The box as every JSON output writes it (schema :data:`BOX_SCHEMA`): ``x, y, z, l, w, h, yaw, score,
+        label`` (the class name), ``vx, vy`` (null without velocity)."""
+        return {k: v for k, v in asdict(self).items() if k != "class_index"}
+
+    @property
+    def name(self) -> str:
+        """The class name: :attr:`label` (the name of 0.1, kept for scripts written against it)."""
+        return self.label
 
 
 @dataclass(frozen=True)
@@ -82,8 +95,9 @@ class DetectionResult:
 
     @property
     def boxes(self) -> list[Box]:
-        return [Box(*(float(v) for v in self.array[i, :7]), float(self.scores[i]), int(self.labels[i]),
-                    self.class_names[int(self.labels[i])], *(float(v) for v in self.array[i, 7:9]))
+        return [Box(*(float(v) for v in self.array[i, :7]), float(self.scores[i]),
+                    self.class_names[int(self.labels[i])], int(self.labels[i]),
+                    *(float(v) for v in self.array[i, 7:9]))
                 for i in range(len(self.array))]
 
     def kitti_labels(self, calib: Calibration) -> str:

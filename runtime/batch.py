@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 from tadp.core.cloud_formats import read_cloud, suffixes
+from tadp.core.pipeline import BOX_SCHEMA
 
 __all__ = ["BatchOptions", "BatchSummary", "BatchWorker", "LocalRunner", "Runner", "cloud_files", "detect_batch"]
 
@@ -112,7 +113,8 @@ class BatchWorker:
                     raise FileNotFoundError(f"no calibration file {calib} for KITTI labels")
                 _write_atomically(out / "label_2" / f"{source.stem}.txt",
                                   result.kitti_labels(Calibration.from_file(calib)))
-            record = {"file": str(source), "model": str(options.model_path), "num_points": result.num_points,
+            record = {"box_schema": BOX_SCHEMA, "file": str(source), "model": str(options.model_path),
+                      "num_points": result.num_points,
                       "num_points_dropped": result.num_points_dropped, "boxes": [b.as_dict() for b in result.boxes]}
             _write_atomically(out / "json" / f"{source.stem}.json", json.dumps(record, indent=1))
             return {"file": str(source), "ok": True, "boxes": len(result.array),

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from pydantic import BaseModel, Field
 
+from tadp.core.pipeline import BOX_SCHEMA
+
 __all__ = ["BoxOut", "ModelRef", "Timing", "DetectResponse", "ErrorBody", "ErrorResponse", "ModelInfo", "Health"]
 
 
 class BoxOut(BaseModel):
-    """A detection in the LiDAR frame (x forward, y left, z up): centre and size in metres, yaw in radians."""
+    """A detection in the LiDAR frame (x forward, y left, z up): centre and size in metres, yaw in radians.
+    The reference of the one box schema (``tadp.core.pipeline.BOX_SCHEMA``) that ``tadp detect`` and
+    ``tadp detect-batch`` write too."""
 
     x: float
     y: float
@@ -18,7 +22,7 @@ class BoxOut(BaseModel):
     h: float
     yaw: float
     score: float
-    label: str
+    label: str = Field(description="the class name")
     vx: float | None = Field(None, description="velocity along x, m/s (models that predict it, e.g. CenterPoint "
                                                 "on nuScenes)")
     vy: float | None = Field(None, description="velocity along y, m/s")
@@ -37,6 +41,7 @@ class Timing(BaseModel):
 
 
 class DetectResponse(BaseModel):
+    box_schema: int = Field(BOX_SCHEMA, description="the version of the boxes' fields")
     boxes: list[BoxOut]
     num_points: int = Field(description="points received")
     num_points_dropped: int = Field(description="points with a NaN or infinite value, dropped")

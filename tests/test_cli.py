@@ -34,7 +34,7 @@ def test_detect_backends_agree_and_say_which_weights_ran(shipped_onnx, kitti_dir
         assert onnx_run["weights"] == torch_run["weights"] == SHIPPED_WEIGHTS
     a, b = onnx_run["results"][0], torch_run["results"][0]
     assert a["num_points"] == b["num_points"] == len(load_frame(kitti_dir, "000008"))
-    assert [x["name"] for x in a["boxes"]] == [x["name"] for x in b["boxes"]]
+    assert [x["label"] for x in a["boxes"]] == [x["label"] for x in b["boxes"]]
     for x, y in zip(a["boxes"], b["boxes"]):
         assert x["score"] == pytest.approx(y["score"], abs=1e-4) and x["x"] == pytest.approx(y["x"], abs=1e-3)
     labels = (tmp_path / "labels" / "000008.txt").read_text().splitlines()
@@ -87,3 +87,36 @@ def test_commands_are_registered_by_their_groups_with_the_runtimes_choices():
         args = parser.parse_args(argv)
         assert args.runtime in (None, "onnxruntime") and args.precision in (None, "f32")
     assert parser.parse_args(["info"]).preset == parser.parse_args(["export"]).preset == common.DEFAULT_PRESET
+
+
+def test_one_box_schema_in_python_cli_batch_and_http(shipped_onnx, kitti_dir, tmp_path):
+    """The HTTP response's box is the reference: the Python Box, ``tadp detect``'s JSON and ``tadp detect-batch``'s
+    write the same fields with the same values on a real frame, each document naming the schema's version
+    (the Ray service runs the same app: tests/test_ray.py compares its answers with it)."""
+    from fastapi.testclient import TestClient
+
+    from tadp.cli import main
+    from tadp.core.cloud_formats import read_cloud
+    from tadp.core.pipeline import BOX_SCHEMA
+    from tadp.runtime.batch import BatchOptions, detect_batch
+    from tadp.runtime.detector import Detector
+    from tadp.service.app import create_app
+    from tadp.service.schemas import BoxOut
+    from tadp.service.settings import Settings
+
+    path = str(shipped_onnx[0])
+    frame = kitti_dir / "velodyne" / "000008.bin"
+    python = [b.as_dict() for b in Detector(path, threads=1).detect(read_cloud(frame)).boxes]
+    assert python and list(python[0]) == list(BoxOut.model_fields)
+    main(["detect", str(frame), "--onnx", path, "--threads", "1", "--json", str(tmp_path / "detect.json")])
+    cli = json.loads((tmp_path / "detect.json").read_text())
+    (tmp_path / "clouds").mkdir()
+    (tmp_path / "clouds" / frame.name).write_bytes(frame.read_bytes())
+    detect_batch(tmp_path / "clouds", tmp_path / "batch", BatchOptions(path, threads=1))
+    batch = json.loads((tmp_path / "batch" / "json" / "000008.json").read_text())
+    with TestClient(create_app(Settings(model_path=path, threads=1))) as client:
+        http = client.post("/detect", content=frame.read_bytes(),
+                           headers={"Content-Type": "application/octet-stream"}).json()
+    assert cli["box_schema"] == batch["box_schema"] == http["box_schema"] == BOX_SCHEMA
+    assert python == cli["results"][0]["boxes"] == batch["boxes"] == http["boxes"]
+    assert {b["label"] for b in python} == {"Car"}

@@ -274,7 +274,7 @@ def test_service_and_torch_backend_serve_an_openpcdet_file(exported, kitti_dir, 
     reference_boxes = reference["results"][0]["boxes"]
     assert len(reference_boxes) == len(served)
     for a, b in zip(sorted(served, key=lambda b: -b["score"]), sorted(reference_boxes, key=lambda b: -b["score"])):
-        assert a["label"] == b["name"] and math.isclose(a["score"], b["score"], abs_tol=1e-4)
+        assert a["label"] == b["label"] and math.isclose(a["score"], b["score"], abs_tol=1e-4)
         assert math.isclose(a["x"], b["x"], abs_tol=1e-3) and math.isclose(a["y"], b["y"], abs_tol=1e-3)
 
 

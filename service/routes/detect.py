@@ -59,7 +59,7 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
         result = await run_in_threadpool(detector.detect, cloud.points, score_threshold, nms_iou, max_detections)
     meta = detector.metadata
     return DetectResponse(
-        boxes=[{**b.as_dict(), "label": b.name} for b in result.boxes], num_points=result.num_points,
+        boxes=[b.as_dict() for b in result.boxes], num_points=result.num_points,
         num_points_dropped=result.num_points_dropped,
         model={"name": meta.preset, "version": meta.versions.get("tadp", ""), "sha256": detector.sha256},
         timing_ms={"decode": (decoded - started) * 1e3, "inference": result.timing_ms["inference"],

@@ -86,7 +86,10 @@ def _detect(args: argparse.Namespace) -> int:
             out = Path(args.png)
             out.mkdir(parents=True, exist_ok=True)
             draw_bev(points, result.boxes, out / f"{Path(path).stem}.png")
-    text = json.dumps({"model": model_name, "backend": pipeline.backend.name, "weights": pipeline.backend.weights,
+    from tadp.core.pipeline import BOX_SCHEMA
+
+    text = json.dumps({"box_schema": BOX_SCHEMA, "model": model_name, "backend": pipeline.backend.name,
+                       "weights": pipeline.backend.weights,
                        "precision": getattr(pipeline.backend, "precision", "f32"),
                        "results": results}, indent=2)
     if args.json:
