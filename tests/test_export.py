@@ -145,6 +145,7 @@ def test_parity_of_the_shipped_model(kitti_dir, shipped_onnx, tmp_path):
         assert sum(c.boxes_torch for c in report.clouds if c.name in FRAMES) > 0
 
 
+@pytest.mark.slow
 def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
     # The same graph code as the shipped model (all seven frames and the odd clouds above) at the paper's sizes:
     # the camera-view frame and the full sweep with the most voxels.

@@ -27,6 +27,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 from tadp.service.app import create_app  # noqa: E402
 from tadp.service.settings import Settings  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 API_KEY = "ray-test-key"
 LIMITS = {"TADP_API_KEY": API_KEY, "TADP_MAX_BODY_BYTES": str(4_000_000), "TADP_MAX_POINTS": "150000",
           "TADP_THREADS": "1"}
