@@ -79,6 +79,7 @@ def soak(onnx_path: str, clouds: list[np.ndarray], minutes: float, clients: int 
     import httpx
 
     rng = np.random.default_rng(seed)
+    stamp = _stamp()  # before the run: the code the server runs is the code at its start
     with _running_service(onnx_path, threads) as (base, process):
         port = int(base.rsplit(":", 1)[1])
         model = httpx.get(base + "/v1/model", timeout=30).json()["metadata"]["tadp.preset"]
@@ -137,7 +138,7 @@ def soak(onnx_path: str, clouds: list[np.ndarray], minutes: float, clients: int 
             w.join(30)
         peak = resident_mb(process.pid, "VmHWM")
     return {"minutes": rows, "summary": _summary(rows, peak), "clients": clients, "slow_clients": slow_clients,
-            "threads": threads, "stamp": _stamp()}
+            "threads": threads, "stamp": stamp}
 
 
 def _summary(rows: list[dict], peak_mb: float) -> dict:
