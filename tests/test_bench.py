@@ -13,7 +13,9 @@ from support import load_frame
 
 def test_quick_benchmark(kitti_dir):
     frames = {"KITTI 000008": load_frame(kitti_dir, "000008")}
-    report = run_benchmark("tiny", None, frames, threads=1, repeat=1, quick=True, service_requests=2)
+    # Medians of three runs on both sides of the sums compared below: with one run each, a burst of the other
+    # test worker during either run put the profiled stages at 3.8x the end-to-end time (CI, 2 workers).
+    report = run_benchmark("tiny", None, frames, threads=1, repeat=3, quick=True, service_requests=2)
     assert report["gemm_peak_gflops"] == max(report["gemm_peak_measurements_gflops"]) > 1
     flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").exists() else []
     assert report["machine"]["isa"] == [f for f in report["machine"]["isa"] if f in flags]  # read, not assumed
