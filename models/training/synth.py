@@ -174,83 +174,97 @@ def _free(candidate: np.ndarray, placed: list[np.ndarray], margin: float = 0.3) 
     return True
 
 
-def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[np.ndarray], list[int]]:
-    """The street, its labelled objects, its unlabelled primitives, and which of those (indices) are the hard
-    negatives placed clear of every labelled object."""
-    street = _Street(rng)
-    objects: list[SceneObject] = []
-    placed: list[np.ndarray] = []
-    static: list[np.ndarray] = []  # clutter primitives, unlabelled
-    negatives: list[int] = []
+class _SceneBuilder:
+    """One street's labelled objects and unlabelled primitives, placed part by part. The parts draw from one
+    generator in a fixed order (:func:`_scene`), so a seed always gives the same scene
+    (``tests/test_synth_scene.py``)."""
 
-    def add(kind, along, across, l, w, h, yaw):
+    def __init__(self, rng: np.random.Generator):
+        self.rng = rng
+        self.street = _Street(rng)
+        self.objects: list[SceneObject] = []
+        self.placed: list[np.ndarray] = []
+        self.static: list[np.ndarray] = []  # clutter primitives, unlabelled
+        self.negatives: list[int] = []  # which of them are hard negatives placed clear of every labelled object
+
+    def add(self, kind, along, across, l, w, h, yaw) -> None:
+        """A labelled object standing on the road (or the sidewalk) where it touches no other."""
+        street, rng = self.street, self.rng
         x, y = street.to_world(along, across)
         z = street.ground_z(x, y) + h / 2
         if abs(across) > street.half_width:  # on the sidewalk
             z += street.kerb
         box = np.array([x, y, z, l, w, h, yaw + street.heading])
-        if np.hypot(x, y) < 3.5 or not _free(box, placed):
+        if np.hypot(x, y) < 3.5 or not _free(box, self.placed):
             return
-        placed.append(box)
+        self.placed.append(box)
         parts = (_car_parts(box, rng, kind == "Van") if kind in ("Car", "Van")
                  else _person_parts(box, rng) if kind == "Pedestrian" else _cyclist_parts(box, rng))
-        objects.append(SceneObject(kind, box, parts))
+        self.objects.append(SceneObject(kind, box, parts))
 
-    def car_size(van=False):
+    def car_size(self, van=False):
+        rng = self.rng
         if van:
             return rng.normal(5.1, 0.3), rng.normal(1.95, 0.1), rng.normal(2.1, 0.15)
         return (np.clip(rng.normal(3.88, 0.43), 3.0, 5.2), np.clip(rng.normal(1.63, 0.10), 1.4, 1.95),
                 np.clip(rng.normal(1.53, 0.14), 1.3, 1.9))
 
-    # Parked rows along both kerbs, parallel or (sometimes) perpendicular, each as full as its street: version 3
-    # filled three quarters of every slot (10.9 labelled cars per frame, against 3.8 in KITTI's 7,481 training
-    # frames and 1.6 in the 7 real frames here).
-    for side in (-1, 1):
-        perpendicular = rng.random() < 0.2
-        occupancy = rng.uniform(0.05, 0.75)
-        along = rng.uniform(-5, 8)
-        while along < 75:
-            van = rng.random() < 0.08
-            l, w, h = car_size(van)
-            if rng.random() < occupancy:
-                across = side * (street.half_width - (l if perpendicular else w) / 2 - rng.uniform(0.1, 0.5))
-                yaw = (math.pi / 2 if perpendicular else 0.0) + rng.normal(0, 0.06) + (math.pi if rng.random() < 0.3 else 0)
-                add("Van" if van else "Car", along, across, l, w, h, yaw)
-            along += (w if perpendicular else l) + rng.uniform(0.5, 6.0 if rng.random() < 0.7 else 15.0)
-    # Traffic in two lanes each way.
-    for _ in range(rng.integers(0, 5)):
-        lane = rng.choice([-1, 1]) * rng.uniform(0.5, 0.75) * street.half_width
-        l, w, h = car_size(rng.random() < 0.05)
-        yaw = (0.0 if lane < 0 else math.pi) + rng.normal(0, 0.05)
-        add("Car", rng.uniform(4, 72), lane, l, w, h, yaw)
-    # Cars at any heading: driveways, a car park, a crossing street.
-    for _ in range(rng.integers(0, 4)):
-        l, w, h = car_size()
-        add("Car", rng.uniform(5, 65), rng.choice([-1, 1]) * rng.uniform(street.half_width + 1.5,
-                                                                         street.half_width + 14), l, w, h,
-            rng.uniform(-math.pi, math.pi))
-    for _ in range(rng.integers(0, 6)):
-        add("Pedestrian", rng.uniform(3, 50), rng.choice([-1, 1]) * (street.half_width + rng.uniform(0.5, street.sidewalk)),
-            rng.uniform(0.5, 0.9), rng.uniform(0.45, 0.7), rng.uniform(1.5, 1.9), rng.uniform(-math.pi, math.pi))
-    for _ in range(rng.integers(0, 3)):
-        add("Cyclist", rng.uniform(5, 50), rng.choice([-1, 1]) * (street.half_width - rng.uniform(0.4, 1.0)),
-            rng.uniform(1.5, 1.9), rng.uniform(0.5, 0.7), rng.uniform(1.6, 1.85), rng.choice([0.0, math.pi]))
-
-    # Clutter, unlabelled: kerbs and sidewalks, walls with gaps and facade features, poles, trees, bushes, and the
-    # hard negatives of a car's size and height that real streets are full of.
-    def clutter(along, across, l, w, h, yaw, reflect, glass=0.0, porosity=0.0, lift=0.0, margin=0.3):
+    def clutter(self, along, across, l, w, h, yaw, reflect, glass=0.0, porosity=0.0, lift=0.0, margin=0.3) -> None:
         """Place one primitive in street coordinates, standing on the road or the sidewalk, unless it would touch
         a labelled object (a hard negative must not hide inside a car's box)."""
+        street = self.street
         x, y = street.to_world(along, across)
         z = street.ground_z(x, y) + (street.kerb if abs(across) > street.half_width else 0.0) + lift + h / 2
         part = primitive(x, y, z, l, w, h, yaw + street.heading, reflect, glass, porosity)
-        if np.hypot(x, y) < 3.0 or not _free(part, placed, margin):
+        if np.hypot(x, y) < 3.0 or not _free(part, self.placed, margin):
             return
-        negatives.append(len(static))
-        static.append(part)
+        self.negatives.append(len(self.static))
+        self.static.append(part)
 
-    def boundary_run(side, along, length, depth, kind):
+    def parked_rows(self) -> None:
+        """Parked rows along both kerbs, parallel or (sometimes) perpendicular, each as full as its street
+        (5-75 % of its slots)."""
+        street, rng = self.street, self.rng
+        for side in (-1, 1):
+            perpendicular = rng.random() < 0.2
+            occupancy = rng.uniform(0.05, 0.75)
+            along = rng.uniform(-5, 8)
+            while along < 75:
+                van = rng.random() < 0.08
+                l, w, h = self.car_size(van)
+                if rng.random() < occupancy:
+                    across = side * (street.half_width - (l if perpendicular else w) / 2 - rng.uniform(0.1, 0.5))
+                    yaw = ((math.pi / 2 if perpendicular else 0.0) + rng.normal(0, 0.06)
+                           + (math.pi if rng.random() < 0.3 else 0))
+                    self.add("Van" if van else "Car", along, across, l, w, h, yaw)
+                along += (w if perpendicular else l) + rng.uniform(0.5, 6.0 if rng.random() < 0.7 else 15.0)
+
+    def traffic(self) -> None:
+        """Cars in two lanes each way; cars at any heading off the street (driveways, a car park, a crossing
+        street); pedestrians on the sidewalks and cyclists at the kerbs."""
+        street, rng = self.street, self.rng
+        for _ in range(rng.integers(0, 5)):
+            lane = rng.choice([-1, 1]) * rng.uniform(0.5, 0.75) * street.half_width
+            l, w, h = self.car_size(rng.random() < 0.05)
+            yaw = (0.0 if lane < 0 else math.pi) + rng.normal(0, 0.05)
+            self.add("Car", rng.uniform(4, 72), lane, l, w, h, yaw)
+        for _ in range(rng.integers(0, 4)):
+            l, w, h = self.car_size()
+            self.add("Car", rng.uniform(5, 65), rng.choice([-1, 1]) * rng.uniform(street.half_width + 1.5,
+                                                                                  street.half_width + 14), l, w, h,
+                     rng.uniform(-math.pi, math.pi))
+        for _ in range(rng.integers(0, 6)):
+            self.add("Pedestrian", rng.uniform(3, 50),
+                     rng.choice([-1, 1]) * (street.half_width + rng.uniform(0.5, street.sidewalk)),
+                     rng.uniform(0.5, 0.9), rng.uniform(0.45, 0.7), rng.uniform(1.5, 1.9),
+                     rng.uniform(-math.pi, math.pi))
+        for _ in range(rng.integers(0, 3)):
+            self.add("Cyclist", rng.uniform(5, 50), rng.choice([-1, 1]) * (street.half_width - rng.uniform(0.4, 1.0)),
+                     rng.uniform(1.5, 1.9), rng.uniform(0.5, 0.7), rng.uniform(1.6, 1.85), rng.choice([0.0, math.pi]))
+
+    def boundary_run(self, side, along, length, depth, kind) -> None:
         """A hedge, low wall or fence along the back of the sidewalk, in pieces of 1.5-4 m."""
+        rng = self.rng
         width, height = {"hedge": (rng.uniform(0.5, 1.4), rng.uniform(0.8, 2.0)),
                          "wall": (rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.5)),
                          "fence": (rng.uniform(0.05, 0.15), rng.uniform(0.9, 2.0))}[kind]
@@ -261,22 +275,31 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
             h = max(height + (rng.normal(0, 0.12) if kind == "hedge" else 0.0), 0.3)
             porosity = (rng.uniform(0.5, 0.9) if kind == "hedge" else rng.uniform(0.5, 0.8) if kind == "fence"
                         else 0.0)
-            clutter(along + piece / 2, side * (depth - width / 2), piece, width, h, rng.normal(0, 0.02), reflect,
-                    porosity=porosity, margin=0.1)
+            self.clutter(along + piece / 2, side * (depth - width / 2), piece, width, h, rng.normal(0, 0.02), reflect,
+                         porosity=porosity, margin=0.1)
             along += piece
 
-    for side in (-1, 1):
+    def sidewalk_and_verge(self, side) -> float:
+        """The kerb's sidewalk and, sometimes, a grass verge behind it; returns the distance of its back edge
+        from the street's centre line."""
+        street, rng = self.street, self.rng
         across = side * (street.half_width + street.sidewalk / 2)
         x, y = street.to_world(40, across)
         z = street.ground_z(x, y) + street.kerb / 2
-        static.append(primitive(x, y, z, 200, street.sidewalk, street.kerb, street.heading, 0.3))
+        self.static.append(primitive(x, y, z, 200, street.sidewalk, street.kerb, street.heading, 0.3))
         back = street.half_width + street.sidewalk
         if rng.random() < 0.4:  # a grass verge between the sidewalk and the buildings
             verge = rng.uniform(1.0, 5.0)
             x, y = street.to_world(40, side * (back + verge / 2))
             height = rng.uniform(0.05, 0.35)
-            static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 200, verge, height, street.heading,
-                                    rng.uniform(0.2, 0.5), porosity=0.9))
+            self.static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 200, verge, height,
+                                         street.heading, rng.uniform(0.2, 0.5), porosity=0.9))
+        return back
+
+    def facades(self, side, back) -> None:
+        """Building walls with gaps, and pillars, steps, bays and porches in front of them: car-height edges near
+        the ground."""
+        street, rng = self.street, self.rng
         along = rng.uniform(-10, 5)
         while along < 90:
             length = rng.uniform(4, 30)
@@ -284,77 +307,108 @@ def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[n
                 depth_off = back + rng.uniform(0.2, 6)
                 height = rng.uniform(2.5, 10)
                 x, y = street.to_world(along + length / 2, side * depth_off)
-                static.append(primitive(x, y, street.ground_z(x, y) + height / 2, length, 0.4, height,
-                                        street.heading, rng.uniform(0.15, 0.5)))
-                # Pillars, steps, bays and porches in front of the facade: car-height edges near the ground.
+                self.static.append(primitive(x, y, street.ground_z(x, y) + height / 2, length, 0.4, height,
+                                             street.heading, rng.uniform(0.15, 0.5)))
                 for _ in range(rng.integers(0, 5) if rng.random() < 0.6 else 0):
                     deep, long_ = rng.uniform(0.3, 1.5), rng.uniform(0.3, 4.0)
-                    clutter(along + rng.uniform(0, length), side * (depth_off - 0.2 - deep / 2), long_, deep,
-                            rng.uniform(0.2, 3.5), 0.0, rng.uniform(0.1, 0.5), margin=0.1)
+                    self.clutter(along + rng.uniform(0, length), side * (depth_off - 0.2 - deep / 2), long_, deep,
+                                 rng.uniform(0.2, 3.5), 0.0, rng.uniform(0.1, 0.5), margin=0.1)
             along += length + rng.uniform(0, 8)
+
+    def sidewalk_edge(self, side, back) -> None:
+        """The sidewalk's back edge: open, or hedges, low walls and fences."""
+        rng = self.rng
         along = rng.uniform(-5, 10)
-        while along < 80:  # the sidewalk's back edge: open, or hedges, low walls and fences
+        while along < 80:
             length = rng.uniform(3, 20)
             kind = rng.choice(["open", "hedge", "wall", "fence"], p=[0.35, 0.3, 0.2, 0.15])
             if kind != "open":
-                boundary_run(side, along, length, back, kind)
+                self.boundary_run(side, along, length, back, kind)
             along += length + rng.uniform(0, 6)
+
+    def poles_and_vegetation(self, side) -> None:
+        """Poles along the kerb; trees (a trunk and a porous crown) and bushes (a few small porous boxes)."""
+        street, rng = self.street, self.rng
         for along in np.arange(rng.uniform(0, 15), 80, rng.uniform(12, 30)):
             x, y = street.to_world(along, side * (street.half_width + 0.4))
             height = rng.uniform(3, 7)
-            static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 0.2, 0.2, height, 0,
-                                    rng.uniform(0.3, 0.7)))
+            self.static.append(primitive(x, y, street.ground_z(x, y) + height / 2, 0.2, 0.2, height, 0,
+                                         rng.uniform(0.3, 0.7)))
         for _ in range(rng.integers(0, 8)):
             along = rng.uniform(0, 70)
             x, y = street.to_world(along, side * (street.half_width + rng.uniform(0.8, street.sidewalk)))
-            if rng.random() < 0.5:  # tree: trunk and a porous crown
+            if rng.random() < 0.5:
                 trunk = rng.uniform(0.2, 0.6)
-                static.append(primitive(x, y, street.ground_z(x, y) + 1.25, trunk, trunk, 2.5, 0, 0.25))
+                self.static.append(primitive(x, y, street.ground_z(x, y) + 1.25, trunk, trunk, 2.5, 0, 0.25))
                 size = rng.uniform(2, 4)
-                static.append(primitive(x, y, street.ground_z(x, y) + 2.5 + size / 2, size, size, size,
-                                        rng.uniform(0, 1), rng.uniform(0.1, 0.4), 0.6, rng.uniform(0.5, 0.8)))
-            else:  # bush: a few small porous boxes
+                self.static.append(primitive(x, y, street.ground_z(x, y) + 2.5 + size / 2, size, size, size,
+                                             rng.uniform(0, 1), rng.uniform(0.1, 0.4), 0.6, rng.uniform(0.5, 0.8)))
+            else:
                 for _ in range(rng.integers(2, 5)):
                     size = rng.uniform(0.5, 1.4)
-                    static.append(primitive(x + rng.normal(0, 0.6), y + rng.normal(0, 0.6),
-                                            street.ground_z(x, y) + size / 2, size, size, size, rng.uniform(0, 1),
-                                            rng.uniform(0.1, 0.4), 0.4, rng.uniform(0.4, 0.8)))
-        # Street furniture on the sidewalk.
+                    self.static.append(primitive(x + rng.normal(0, 0.6), y + rng.normal(0, 0.6),
+                                                 street.ground_z(x, y) + size / 2, size, size, size, rng.uniform(0, 1),
+                                                 rng.uniform(0.1, 0.4), 0.4, rng.uniform(0.4, 0.8)))
+
+    def street_furniture(self, side) -> None:
+        """Bins, cabinets, benches and bus shelters on the sidewalk."""
+        street, rng = self.street, self.rng
         for _ in range(rng.integers(0, 6)):
             along = rng.uniform(2, 60)
             across = side * (street.half_width + rng.uniform(0.3, max(street.sidewalk - 0.3, 0.4)))
             kind = rng.choice(["bin", "cabinet", "bench", "shelter"], p=[0.35, 0.3, 0.25, 0.1])
             if kind == "bin":
-                clutter(along, across, rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.8), rng.uniform(0.9, 1.3), 0.0,
-                        rng.uniform(0.1, 0.6))
+                self.clutter(along, across, rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.8), rng.uniform(0.9, 1.3), 0.0,
+                             rng.uniform(0.1, 0.6))
             elif kind == "cabinet":
-                clutter(along, across, rng.uniform(0.6, 1.5), rng.uniform(0.3, 0.7), rng.uniform(1.0, 1.7), 0.0,
-                        rng.uniform(0.2, 0.7))
+                self.clutter(along, across, rng.uniform(0.6, 1.5), rng.uniform(0.3, 0.7), rng.uniform(1.0, 1.7), 0.0,
+                             rng.uniform(0.2, 0.7))
             elif kind == "bench":
                 length, reflect = rng.uniform(1.5, 2.5), rng.uniform(0.1, 0.5)
-                clutter(along, across, length, 0.6, 0.08, 0.0, reflect, lift=0.42)
-                clutter(along, across + side * 0.3, length, 0.08, 0.45, 0.0, reflect, lift=0.5, margin=0.0)
+                self.clutter(along, across, length, 0.6, 0.08, 0.0, reflect, lift=0.42)
+                self.clutter(along, across + side * 0.3, length, 0.08, 0.45, 0.0, reflect, lift=0.5, margin=0.0)
             else:  # bus shelter: a roof on glass walls
                 length, deep, height = rng.uniform(3, 6), rng.uniform(1.3, 2.0), rng.uniform(2.3, 2.6)
-                clutter(along, across, length, deep, 0.1, 0.0, rng.uniform(0.2, 0.5), lift=height)
-                clutter(along, across + side * deep / 2, length, 0.05, height, 0.0, 0.1, glass=0.6, margin=0.0)
+                self.clutter(along, across, length, deep, 0.1, 0.0, rng.uniform(0.2, 0.5), lift=height)
+                self.clutter(along, across + side * deep / 2, length, 0.05, height, 0.0, 0.1, glass=0.6, margin=0.0)
                 for end in (-1, 1):
-                    clutter(along + end * length / 2, across, 0.05, deep, height, 0.0, 0.1, glass=0.6, margin=0.0)
-    # Car-sized boxes that are not cars: skips, containers, trailers (rays pass under them), kiosks; in the
-    # parked rows or off the street at any heading.
-    for _ in range(rng.integers(0, 4)):
-        side = rng.choice([-1, 1])
-        kind = rng.choice(["container", "trailer", "kiosk"], p=[0.45, 0.35, 0.2])
-        l, w, h, lift = {"container": (rng.uniform(2.0, 6.1), rng.uniform(1.6, 2.5), rng.uniform(0.9, 2.6), 0.0),
-                         "trailer": (rng.uniform(2.0, 4.5), rng.uniform(1.4, 2.1), rng.uniform(0.4, 1.6),
-                                     rng.uniform(0.35, 0.6)),
-                         "kiosk": (rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.5), rng.uniform(2.0, 2.8), 0.0)}[kind]
-        if rng.random() < 0.4:
-            across, yaw = side * (street.half_width - w / 2 - rng.uniform(0.1, 0.5)), rng.normal(0, 0.05)
-        else:
-            across, yaw = side * rng.uniform(street.half_width + 1.5, street.half_width + 14), rng.uniform(-math.pi, math.pi)
-        clutter(rng.uniform(4, 60), across, l, w, h, yaw, rng.uniform(0.1, 0.6), lift=lift)
-    return street, objects, static, negatives
+                    self.clutter(along + end * length / 2, across, 0.05, deep, height, 0.0, 0.1, glass=0.6,
+                                 margin=0.0)
+
+    def car_sized_negatives(self) -> None:
+        """Car-sized boxes that are not cars: skips, containers, trailers (rays pass under them), kiosks; in the
+        parked rows or off the street at any heading."""
+        street, rng = self.street, self.rng
+        for _ in range(rng.integers(0, 4)):
+            side = rng.choice([-1, 1])
+            kind = rng.choice(["container", "trailer", "kiosk"], p=[0.45, 0.35, 0.2])
+            l, w, h, lift = {"container": (rng.uniform(2.0, 6.1), rng.uniform(1.6, 2.5), rng.uniform(0.9, 2.6), 0.0),
+                             "trailer": (rng.uniform(2.0, 4.5), rng.uniform(1.4, 2.1), rng.uniform(0.4, 1.6),
+                                         rng.uniform(0.35, 0.6)),
+                             "kiosk": (rng.uniform(1.0, 2.5), rng.uniform(1.0, 2.5), rng.uniform(2.0, 2.8), 0.0)}[kind]
+            if rng.random() < 0.4:
+                across, yaw = side * (street.half_width - w / 2 - rng.uniform(0.1, 0.5)), rng.normal(0, 0.05)
+            else:
+                across = side * rng.uniform(street.half_width + 1.5, street.half_width + 14)
+                yaw = rng.uniform(-math.pi, math.pi)
+            self.clutter(rng.uniform(4, 60), across, l, w, h, yaw, rng.uniform(0.1, 0.6), lift=lift)
+
+
+def _scene(rng: np.random.Generator) -> tuple[_Street, list[SceneObject], list[np.ndarray], list[int]]:
+    """The street, its labelled objects, its unlabelled primitives, and which of those (indices) are the hard
+    negatives placed clear of every labelled object. The labelled objects come first (placed clutter keeps clear
+    of them), then each side's roadside, then the car-sized boxes that are not cars."""
+    scene = _SceneBuilder(rng)
+    scene.parked_rows()
+    scene.traffic()
+    for side in (-1, 1):
+        back = scene.sidewalk_and_verge(side)
+        scene.facades(side, back)
+        scene.sidewalk_edge(side, back)
+        scene.poles_and_vegetation(side)
+        scene.street_furniture(side)
+    scene.car_sized_negatives()
+    return scene.street, scene.objects, scene.static, scene.negatives
 
 
 def _ray_directions(elevations: np.ndarray = ELEVATIONS) -> np.ndarray:
