@@ -57,22 +57,45 @@ def free_port() -> int:
 @contextmanager
 def running_server(model: str, arguments: tuple[str, ...] = (), **settings: str):
     """A real ``tadp serve`` process on a free loopback port, ready; ``settings`` as ``TADP_*`` variables
-    (``max_points="1000"`` sets ``TADP_MAX_POINTS``). Yields ``(base URL, process)``; stopped after."""
+    (``max_points="1000"`` sets ``TADP_MAX_POINTS``; one inference thread unless ``threads`` says otherwise).
+    Yields ``(base URL, process)``; stopped after (a process that already exited is left as it is). A server that
+    does not come up fails the test with the end of its output."""
     import os
     import subprocess
     import sys
+    import tempfile
 
     from tadp.bench.service_load import wait_until_ready
 
     port = free_port()
-    env = dict(os.environ, TADP_MODEL_PATH=str(model), TADP_PORT=str(port), TADP_THREADS="1", TADP_LOG="warning",
-               **{f"TADP_{k.upper()}": str(v) for k, v in settings.items()})
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        assert wait_until_ready(base, timeout_s=240), f"tadp serve {' '.join(arguments)} did not become ready"
-        yield base, process
-    finally:
-        process.terminate()
-        process.wait(timeout=120)
+    env = dict(os.environ)
+    env.update({"TADP_MODEL_PATH": str(model), "TADP_PORT": str(port), "TADP_THREADS": "1", "TADP_LOG": "warning"})
+    env.update({f"TADP_{k.upper()}": str(v) for k, v in settings.items()})
+    with tempfile.TemporaryFile() as log:
+        process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env, stdout=log,
+                                   stderr=subprocess.STDOUT)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            if not wait_until_ready(base, timeout_s=240):
+                log.seek(0)
+                pytest.fail(f"tadp serve {' '.join(arguments)} did not become ready: "
+                            + log.read().decode(errors="replace")[-2000:])
+            yield base, process
+        finally:
+            if process.poll() is None:
+                process.terminate()
+            process.wait(timeout=120)
+
+
+@contextmanager
+def app_client(model, raise_server_exceptions: bool = True, **settings):
+    """The app in process (FastAPI's TestClient, lifespan run: the model loaded and warmed up), one inference
+    thread unless ``threads`` says otherwise."""
+    from fastapi.testclient import TestClient
+
+    from tadp.service.app import create_app
+    from tadp.service.settings import Settings
+
+    config = Settings(model_path=str(model), **{"threads": 1, **settings})
+    with TestClient(create_app(config), raise_server_exceptions=raise_server_exceptions) as client:
+        yield client

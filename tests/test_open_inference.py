@@ -9,11 +9,8 @@ import json
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from tadp.service.app import create_app
-from tadp.service.settings import Settings
-from support import FRAMES, load_frame, running_server
+from support import FRAMES, app_client, load_frame, running_server
 
 MODEL = "tadp_lite_kitti_car"
 INFER = f"/v2/models/{MODEL}/infer"
@@ -23,8 +20,7 @@ MAX_POINTS = 150_000
 
 @pytest.fixture(scope="module")
 def client(shipped_onnx):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=8 << 20, max_points=MAX_POINTS)
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], max_body_bytes=8 << 20, max_points=MAX_POINTS) as c:
         yield c
 
 
@@ -224,8 +220,7 @@ def test_unknown_models_and_routes_under_v2_are_404_in_the_protocols_shape(clien
 
 
 def test_api_key_limits_and_metrics_are_the_services(shipped_onnx, frame):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, api_key="s3cret")
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], api_key="s3cret") as c:
         assert c.get("/v2/health/live").status_code == 200 and c.get("/v2").status_code == 200
         assert "X-API-Key" in assert_v2_error(c.get(f"/v2/models/{MODEL}"), 401)
         body, headers = binary_request(frame[:500])
@@ -238,10 +233,8 @@ def test_api_key_limits_and_metrics_are_the_services(shipped_onnx, frame):
 
 
 def test_inference_counts_against_the_concurrency_limit_and_metadata_does_not(shipped_onnx, frame):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_concurrency=1)
-    app = create_app(settings)
-    with TestClient(app) as c:
-        app.state.tadp.in_flight = 1  # one request in progress
+    with app_client(shipped_onnx[0], max_concurrency=1) as c:
+        c.app.state.tadp.in_flight = 1  # one request in progress
         body, headers = binary_request(frame[:500])
         r = c.post(INFER, content=body, headers=headers)
         assert_v2_error(r, 503)

@@ -8,7 +8,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,14 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support import load_frame
+from support import app_client, free_port, load_frame
 
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'tadp[ray]'; CI installs it)")
-
-from fastapi.testclient import TestClient  # noqa: E402
-
-from tadp.service.app import create_app  # noqa: E402
-from tadp.service.settings import Settings  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -33,12 +27,6 @@ API_KEY = "ray-test-key"
 LIMITS = {"TADP_API_KEY": API_KEY, "TADP_MAX_BODY_BYTES": str(4_000_000), "TADP_MAX_POINTS": "150000",
           "TADP_THREADS": "1"}
 REPLICA_PROCESS = "ServeReplica:tadp:tadp-model"  # how Ray names a model replica's process
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def replica_pids() -> set[int]:
@@ -84,7 +72,7 @@ def ray_cluster(tmp_path_factory):
     if token is not None:
         env["RAY_AUTH_TOKEN_PATH"] = str(token)
     for attempt in range(3):
-        port = _free_port()
+        port = free_port()
         started = subprocess.run([ray_cli, "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
                                   "--num-cpus", str(os.cpu_count()), "--include-dashboard", "false",
                                   "--disable-usage-stats"], env=env, capture_output=True, text=True, timeout=180)
@@ -107,7 +95,7 @@ def ray_service(shipped_onnx, ray_cluster):
     from tadp.bench.service_load import wait_until_ready
 
     address, cluster_env = ray_cluster
-    port = _free_port()
+    port = free_port()
     env = dict(cluster_env, **LIMITS, TADP_GRACEFUL_SHUTDOWN_S="20")
     process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", "--ray", "--replicas", "2",
                                 "--address", address, "--onnx", str(shipped_onnx[0]), "--port", str(port)],
@@ -129,9 +117,8 @@ def ray_service(shipped_onnx, ray_cluster):
 @pytest.fixture(scope="module")
 def local_client(shipped_onnx):
     """The single-process app with the same settings: the reference a Ray client must not tell apart."""
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, api_key=API_KEY, max_body_bytes=4_000_000,
-                        max_points=150_000)
-    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+    with app_client(shipped_onnx[0], raise_server_exceptions=False, api_key=API_KEY, max_body_bytes=4_000_000,
+                    max_points=150_000) as client:
         yield client
 
 
@@ -301,7 +288,7 @@ def test_serve_ray_refuses_more_replicas_than_the_cluster_has_cpus(shipped_onnx)
     """Without --address, a new local cluster of this machine's CPUs (not the one running beside it), started
     and stopped by the command itself."""
     out = subprocess.run([sys.executable, "-m", "tadp.cli", "serve", "--ray", "--replicas", str(os.cpu_count() + 1),
-                          "--threads", "1", "--onnx", str(shipped_onnx[0]), "--port", str(_free_port())],
+                          "--threads", "1", "--onnx", str(shipped_onnx[0]), "--port", str(free_port())],
                          capture_output=True, text=True, timeout=180)
     assert out.returncode == 2, out.stderr[-2000:]
     last = out.stderr.strip().splitlines()[-1]

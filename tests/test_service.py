@@ -6,23 +6,17 @@ from __future__ import annotations
 import gzip
 import io
 import json
-import os
-import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from tadp.bench.service_load import resident_mb, wait_until_ready
-from tadp.service.app import create_app
+from tadp.bench.service_load import resident_mb
 from tadp.service.settings import Settings
 from cloud_samples import lzf_literals, pcd_header
-from support import load_frame
+from support import app_client, load_frame, running_server
 
 OCTET = {"Content-Type": "application/octet-stream"}
 
@@ -34,9 +28,7 @@ def frame(kitti_dir):
 
 @pytest.fixture(scope="module")
 def client(shipped_onnx):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=8 * 1024 * 1024,
-                        max_points=400_000)
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], max_body_bytes=8 * 1024 * 1024, max_points=400_000) as c:
         yield c
 
 
@@ -77,8 +69,7 @@ def test_health_ready_model_metrics_and_openapi(client):
 
 
 def test_metrics_are_labelled_by_route_and_the_concurrency_limit_spares_health(shipped_onnx, frame):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_concurrency=2)
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], max_concurrency=2) as c:
         state = c.app.state.tadp
         assert c.post("/detect", content=frame[:2000].tobytes(), headers=OCTET).status_code == 200
         assert c.post("/detect", content=b"x", headers={"Content-Type": "text/plain"}).status_code == 415
@@ -197,10 +188,9 @@ def test_bad_input_is_refused_clearly(client, frame, case):
 
 
 def test_pcd_that_inflates_past_the_byte_limit_is_413(shipped_onnx, frame):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=4 << 20, max_points=10_000_000)
     n = 300_000  # 300k points x 16 B = 4.8 MB once inflated, over the 4 MiB limit; the body itself is tiny
     body = pcd(data="binary_compressed", n=n, body=struct.pack("<II", 10, n * 16) + b"\0" * 10)
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], max_body_bytes=4 << 20, max_points=10_000_000) as c:
         assert_error(c.post("/detect", content=body, headers={"Content-Type": "application/x-pcd"}), 413,
                      "cloud_too_large")
         still_serving(c, frame)
@@ -223,8 +213,7 @@ def test_empty_nonfinite_and_out_of_range(client, frame):
 
 
 def test_api_key(shipped_onnx, frame):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, api_key="s3cret")
-    with TestClient(create_app(settings)) as c:
+    with app_client(shipped_onnx[0], api_key="s3cret") as c:
         assert_error(c.post("/detect", content=frame.tobytes(), headers=OCTET), 401, "unauthorized")
         assert_error(c.get("/v1/model", headers={"X-API-Key": "wrong"}), 401)
         assert c.get("/healthz").status_code == 200 and c.get("/readyz").status_code == 200
@@ -233,26 +222,10 @@ def test_api_key(shipped_onnx, frame):
         assert ok.status_code == 200
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(shipped_onnx):
-    port = free_port()
-    env = dict(os.environ, TADP_MODEL_PATH=str(shipped_onnx[0]), TADP_PORT=str(port), TADP_THREADS="2",
-               TADP_MAX_CONCURRENCY="4", TADP_LOG="warning")
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    if not wait_until_ready(base):
-        process.kill()
-        pytest.fail("the server did not become ready: " + process.stdout.read().decode()[-2000:])
-    yield base, process
-    process.terminate()
-    process.wait(timeout=60)
+    with running_server(shipped_onnx[0], threads=2, max_concurrency=4) as (base, process):
+        yield base, process
 
 
 def test_concurrent_clients_match_sequential(server, kitti_dir):
@@ -322,8 +295,7 @@ def test_openvino_runtime_serves_the_same_contract(shipped_onnx, frame, client):
     if not openvino_available():
         pytest.skip("OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
     reference = still_serving(client, frame)
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, runtime="openvino", precision="f32")
-    with TestClient(create_app(settings)) as openvino:
+    with app_client(shipped_onnx[0], runtime="openvino", precision="f32") as openvino:
         info = openvino.get("/v1/model").json()
         assert info["runtime"] == "openvino" and info["precision"] == "f32"
         served = still_serving(openvino, frame)

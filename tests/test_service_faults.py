@@ -18,14 +18,13 @@ from tadp.runtime.detector import Detector
 from tadp.service.app import create_app
 from tadp.service.settings import Settings
 from cloud_samples import CLOUD, ply_header, valid_files
+from support import app_client, running_server
 
 
 @pytest.fixture(scope="module")
 def served(shipped_onnx):
-    settings = Settings(model_path=str(shipped_onnx[0]), threads=1, max_body_bytes=1 << 20, max_points=100_000)
-    app = create_app(settings)
-    with TestClient(app) as client:
-        yield app, client
+    with app_client(shipped_onnx[0], max_body_bytes=1 << 20, max_points=100_000) as client:
+        yield client.app, client
 
 
 def errors_counted(client, cause: str) -> float:
@@ -194,25 +193,14 @@ def test_sigterm_lets_the_request_in_flight_finish_then_refuses_and_exits(shippe
     """A real ``tadp serve``: SIGTERM while a detection runs. That request gets its 200 with the same boxes as
     before, a new connection is refused, and the process exits within the grace period."""
     import signal
-    import socket
     import threading
     import time
 
     import httpx
 
-    from tadp.bench.service_load import wait_until_ready
     from support import load_frame
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = dict(__import__("os").environ, TADP_MODEL_PATH=str(shipped_onnx[0]), TADP_PORT=str(port),
-               TADP_THREADS="1", TADP_GRACEFUL_SHUTDOWN_S="60", TADP_LOG="warning")
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        assert wait_until_ready(base), process.stdout.read1().decode()[-2000:]
+    with running_server(shipped_onnx[0], graceful_shutdown_s=60) as (base, process):
         frame = load_frame(kitti_dir, "000005")
         # Eight jittered copies of a full sweep: ~1M points, long enough a request to be caught in flight.
         rng = np.random.default_rng(0)
@@ -245,10 +233,7 @@ def test_sigterm_lets_the_request_in_flight_finish_then_refuses_and_exits(shippe
         # uvicorn re-raises the signal once it has shut down, so the exit status is the SIGTERM's own
         assert process.wait(timeout=60) in (0, -signal.SIGTERM)
         assert time.time() - stopped_at < 60
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait(timeout=30)
+
 
 
 def _trap_model(shipped: str, path) -> None:
@@ -278,26 +263,10 @@ def _trap_model(shipped: str, path) -> None:
 @pytest.fixture(scope="module")
 def trap_server(shipped_onnx, tmp_path_factory):
     """A real ``tadp serve`` process serving the trap model; its base URL and process."""
-    import socket
-
-    from tadp.bench.service_load import wait_until_ready
-
     path = tmp_path_factory.mktemp("trap") / "trap.onnx"
     _trap_model(str(shipped_onnx[0]), path)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = dict(__import__("os").environ, TADP_MODEL_PATH=str(path), TADP_PORT=str(port), TADP_THREADS="1",
-               TADP_LOG="warning", TADP_MAX_BODY_BYTES=str(64 << 20))
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        assert wait_until_ready(base), "the trap model's server did not start"
+    with running_server(path, max_body_bytes=64 << 20) as (base, process):
         yield base, process
-    finally:
-        process.terminate()
-        process.wait(timeout=60)
 
 
 def test_onnxruntime_failing_inside_a_request_of_a_real_server_is_a_counted_500(trap_server):
