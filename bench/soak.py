@@ -116,7 +116,8 @@ def soak(onnx_path: str, clouds: list[np.ndarray], minutes: float, clients: int 
 
         def slow():
             while not stop.is_set():
-                current[0].add(_trickle(port, clouds[0].nbytes, stop))
+                outcome = _trickle(port, clouds[0].nbytes, stop)
+                current[0].add(outcome)  # to the minute it ended in (a trickle spans minute boundaries)
 
         workers = [threading.Thread(target=normal, args=(i,), daemon=True) for i in range(clients)]
         workers += [threading.Thread(target=slow, daemon=True) for _ in range(slow_clients)]
