@@ -53,7 +53,7 @@ class TensorMeta(BaseModel):
     shape: list[int] = Field(description="-1 for a dynamic axis")
 
 
-class ModelMetadata(BaseModel):
+class ModelMetadataResponse(BaseModel):
     name: str
     versions: list[str]
     platform: str = Field(description="onnxruntime_onnx, or openvino")
@@ -153,9 +153,9 @@ async def ready(state: AppState = Depends(get_state)):
     return Ready(ready=True)
 
 
-def _metadata(detector: Detector) -> ModelMetadata:
+def _metadata(detector: Detector) -> ModelMetadataResponse:
     point_input, outputs = tensors(detector)
-    return ModelMetadata(
+    return ModelMetadataResponse(
         name=detector.metadata.preset, versions=[MODEL_VERSION],
         platform="onnxruntime_onnx" if detector.runtime == "onnxruntime" else detector.runtime,
         inputs=[TensorMeta(**point_input.as_dict())], outputs=[TensorMeta(**o.as_dict()) for o in outputs],
@@ -165,13 +165,13 @@ def _metadata(detector: Detector) -> ModelMetadata:
 AUTH = [Depends(require_api_key)]
 
 
-@router.get("/models/{model_name}", response_model=ModelMetadata, responses=_errors(401, 404, 503),
+@router.get("/models/{model_name}", response_model=ModelMetadataResponse, responses=_errors(401, 404, 503),
             dependencies=AUTH, summary="model metadata")
 async def model_metadata(detector: Detector = Depends(_model)):
     return _metadata(detector)
 
 
-@router.get("/models/{model_name}/versions/{model_version}", response_model=ModelMetadata,
+@router.get("/models/{model_name}/versions/{model_version}", response_model=ModelMetadataResponse,
             responses=_errors(401, 404, 503), dependencies=AUTH, summary="model metadata of a version")
 async def model_version_metadata(detector: Detector = Depends(_model_version)):
     return _metadata(detector)
