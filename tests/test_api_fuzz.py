@@ -77,4 +77,6 @@ def test_every_operation_answers_as_documented(api_schema):
         if len(operation.body) or any(True for _ in operation.iter_parameters()):  # else one request is all
             assert sum(statuses.values()) >= min(budget, 10), statuses  # the budget really ran
         if path_parameters and operation.path.endswith("/infer"):
-            assert statuses["HTTP 400"] and statuses["HTTP 200"], statuses  # bodies past the parsing, and refused
+            # Generated bodies reach the parsing (400) and get past its checks of name, datatype, rank and columns
+            # (413 for a point count over the limit; a few runs also draw a whole valid cloud, 200).
+            assert statuses["HTTP 400"] and statuses["HTTP 413"] + statuses["HTTP 200"], statuses
