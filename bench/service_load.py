@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["serve_and_load", "compare_services", "wait_until_ready", "resident_mb", "PROTOCOLS"]
+__all__ = ["serve_and_load", "compare_services", "running_service", "request_for", "free_port", "wait_until_ready",
+           "resident_mb", "PROTOCOLS"]
 
 
 def wait_until_ready(base: str, timeout_s: float = 120) -> bool:
@@ -46,7 +47,8 @@ def resident_mb(pid: int, field: str = "VmRSS") -> float:
 PROTOCOLS = ("detect", "v2")
 
 
-def _request(protocol: str, cloud: np.ndarray, model: str) -> tuple[str, bytes, dict]:
+def request_for(protocol: str, cloud: np.ndarray, model: str) -> tuple[str, bytes, dict]:
+    """``(path, body, headers)`` posting ``cloud`` by ``protocol`` (:data:`PROTOCOLS`) to ``model``."""
     if protocol == "detect":
         return "/detect", cloud.tobytes(), {"Content-Type": "application/octet-stream"}
     head = json.dumps({"inputs": [{"name": "points", "shape": list(cloud.shape), "datatype": "FP32",
@@ -81,24 +83,39 @@ def _post_all(base: str, bodies: list, clients: int) -> list[float]:
     return latencies
 
 
-@contextmanager
-def _running_service(onnx_path: str, threads: int, arguments: list[str] = ()):
-    """A ``tadp serve [arguments]`` process on a free loopback port, ready: (base URL, process); stopped after."""
+def free_port() -> int:
+    """A loopback TCP port nobody listens on now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = dict(os.environ, TADP_MODEL_PATH=onnx_path, TADP_PORT=str(port), TADP_THREADS=str(threads),
-               TADP_MAX_CONCURRENCY="8", TADP_LOG="warning")
-    process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        if not wait_until_ready(base, timeout_s=240):
-            raise RuntimeError(f"tadp serve {' '.join(arguments)} did not become ready")
-        yield base, process
-    finally:
-        process.terminate()
-        process.wait(timeout=120)
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running_service(onnx_path: str, threads: int = 1, arguments: tuple[str, ...] = (), **settings):
+    """A ``tadp serve [arguments]`` process on a free loopback port, ready: ``(base URL, process)``; stopped after
+    (a process that already exited is left as it is). ``settings``: ``TADP_*`` variables (``max_points=1000`` sets
+    ``TADP_MAX_POINTS``). A server that does not come up raises RuntimeError with the end of its output."""
+    import tempfile
+
+    port = free_port()
+    env = dict(os.environ)
+    env.update({"TADP_MODEL_PATH": str(onnx_path), "TADP_PORT": str(port), "TADP_THREADS": str(threads),
+                "TADP_LOG": "warning"})
+    env.update({f"TADP_{k.upper()}": str(v) for k, v in settings.items()})
+    with tempfile.TemporaryFile() as log:
+        process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env, stdout=log,
+                                   stderr=subprocess.STDOUT)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            if not wait_until_ready(base, timeout_s=240):
+                log.seek(0)
+                raise RuntimeError(f"tadp serve {' '.join(arguments)} did not become ready: "
+                                   + log.read().decode(errors="replace")[-2000:])
+            yield base, process
+        finally:
+            if process.poll() is None:
+                process.terminate()
+            process.wait(timeout=120)
 
 
 def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: int,
@@ -106,7 +123,7 @@ def serve_and_load(onnx_path: str, frame: np.ndarray, threads: int, requests: in
     """Latency at 1 / 2 / 4 clients posting ``frame`` ``requests`` times each, and the peak RSS; then, if
     ``mixed`` clouds are given, ``mixed_rounds`` rounds of 4 clients posting each of them 4 times, with the
     resident memory after each round (the steady state of a service under mixed cloud sizes)."""
-    with _running_service(onnx_path, threads) as (base, process):
+    with running_service(onnx_path, threads, max_concurrency=8) as (base, process):
         results = {}
         for clients in (1, 2, 4):
             start = time.perf_counter()
@@ -137,9 +154,9 @@ def compare_services(onnx_path: str, clouds: list[np.ndarray], setups: dict[str,
 
     results = {}
     for name, (arguments, threads) in setups.items():
-        with _running_service(onnx_path, threads, arguments) as (base, _):
+        with running_service(onnx_path, threads, tuple(arguments), max_concurrency=8) as (base, _):
             model = httpx.get(base + "/v1/model", timeout=30).json()["metadata"]["tadp.preset"]
-            requests = {p: [_request(p, cloud, model) for cloud in clouds] for p in protocols}
+            requests = {p: [request_for(p, cloud, model) for cloud in clouds] for p in protocols}
             for protocol in protocols:
                 _post_all(base, (requests[protocol] * 8)[:8], 4)
             latencies = {(p, c): [] for p in protocols for c in (1, 4)}

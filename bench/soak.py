@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .service_load import _request, _running_service, resident_mb
+from .service_load import request_for, resident_mb, running_service
 
 __all__ = ["soak", "soak_markdown"]
 
@@ -80,15 +80,18 @@ def soak(onnx_path: str, clouds: list[np.ndarray], minutes: float, clients: int 
 
     rng = np.random.default_rng(seed)
     stamp = _stamp()  # before the run: the code the server runs is the code at its start
-    with _running_service(onnx_path, threads) as (base, process):
+    with running_service(onnx_path, threads, max_concurrency=8) as (base, process):
         port = int(base.rsplit(":", 1)[1])
         model = httpx.get(base + "/v1/model", timeout=30).json()["metadata"]["tadp.preset"]
         stop = threading.Event()
         current = [_Minute()]
         bomb = gzip.compress(b"\0" * (65 << 20))  # 64 KiB that inflate past the default 64 MiB limit
 
+        # Each client's order of kinds, drawn here: a Generator is not to be shared between threads.
+        orders = [rng.permutation(len(MIX) * 10) % len(MIX) for _ in range(clients)]
+
         def normal(index: int):
-            order = rng.permutation(len(MIX) * 10) % len(MIX)
+            order = orders[index]
             with httpx.Client(base_url=base, timeout=120) as c:
                 step = index
                 while not stop.is_set():
@@ -96,7 +99,7 @@ def soak(onnx_path: str, clouds: list[np.ndarray], minutes: float, clients: int 
                     cloud = clouds[step % len(clouds)]
                     step += 1
                     if kind in ("frame", "v2"):
-                        path, body, headers = _request("detect" if kind == "frame" else "v2", cloud, model)
+                        path, body, headers = request_for("detect" if kind == "frame" else "v2", cloud, model)
                     elif kind == "wrong_type":
                         path, body, headers = "/detect", b"{}", {"Content-Type": "text/plain"}
                     elif kind == "not_whole_points":

@@ -23,10 +23,16 @@ from .errors import SHUTDOWN_SCOPE_KEY
 __all__ = ["bounded_protocol", "BoundedH11Protocol"]
 
 
-def _raw_response(status: int, reason: bytes, message: bytes) -> h11.Response:
-    return h11.Response(status_code=status, reason=reason, headers=[
-        (b"content-type", b"application/json"), (b"connection", b"close"),
-        (b"content-length", str(len(message)).encode())])
+def _answer(conn: h11.Connection, transport, status: int, reason: bytes, code: str, message: str) -> None:
+    """Write a JSON error with ``Connection: close`` straight on the connection (the app is not asked)."""
+    body = b'{"error": {"code": "%s", "message": "%s"}}' % (code.encode(), message.encode())
+    try:
+        transport.write(conn.send(h11.Response(status_code=status, reason=reason, headers=[
+            (b"content-type", b"application/json"), (b"connection", b"close"),
+            (b"content-length", str(len(body)).encode())])))
+        transport.write(conn.send(h11.Data(data=body)) + conn.send(h11.EndOfMessage()))
+    except h11.LocalProtocolError:
+        pass
 
 
 class BoundedH11Protocol(H11Protocol):
@@ -80,24 +86,16 @@ class BoundedH11Protocol(H11Protocol):
             return
         self.on_header_timeout()
         if self._head_bytes and self.conn.our_state is h11.IDLE:
-            message = b'{"error": {"code": "header_timeout", "message": "the request headers did not arrive in time"}}'
-            try:
-                self.transport.write(self.conn.send(_raw_response(408, b"Request Timeout", message)))
-                self.transport.write(self.conn.send(h11.Data(data=message)) + self.conn.send(h11.EndOfMessage()))
-            except h11.LocalProtocolError:
-                pass
+            _answer(self.conn, self.transport, 408, b"Request Timeout", "header_timeout",
+                    "the request headers did not arrive in time")
         self.transport.close()
 
     def shutdown(self) -> None:
         cycle = self.cycle
         if cycle is not None and not cycle.response_started and cycle.more_body and not cycle.disconnected:
             self.on_shutdown_cut()
-            message = b'{"error": {"code": "shutting_down", "message": "the server is shutting down"}}'
-            try:
-                self.transport.write(self.conn.send(_raw_response(503, b"Service Unavailable", message)))
-                self.transport.write(self.conn.send(h11.Data(data=message)) + self.conn.send(h11.EndOfMessage()))
-            except h11.LocalProtocolError:
-                pass
+            _answer(self.conn, self.transport, 503, b"Service Unavailable", "shutting_down",
+                    "the server is shutting down")
             cycle.scope[SHUTDOWN_SCOPE_KEY] = True  # type: ignore[literal-required]
             cycle.disconnected = True  # the app's own answer is not sent
             cycle.message_event.set()  # the app's pending receive() returns http.disconnect

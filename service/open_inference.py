@@ -21,9 +21,8 @@ __all__ = ["ProtocolError", "InferRequest", "OutputSpec", "TensorMetadata", "par
            "HEADER_LENGTH", "DATATYPES"]
 
 HEADER_LENGTH = "inference-header-content-length"
-# The protocol's tensor datatypes, as numpy dtypes (little-endian on the wire).
-DATATYPES = {"BOOL": "?", "UINT8": "<u1", "UINT16": "<u2", "UINT32": "<u4", "UINT64": "<u8", "INT8": "<i1",
-             "INT16": "<i2", "INT32": "<i4", "INT64": "<i8", "FP16": "<f2", "FP32": "<f4", "FP64": "<f8"}
+# The protocol's datatypes this model's tensors have, as numpy dtypes (little-endian on the wire).
+DATATYPES = {"INT64": "<i8", "FP32": "<f4"}
 # Request parameters the pipeline reads: name -> (type, lowest, highest), as POST /detect's query parameters.
 PIPELINE_PARAMETERS = {"score_threshold": (float, 0.0, 1.0), "nms_iou": (float, 0.0, 1.0),
                        "max_detections": (int, 1, 1000)}

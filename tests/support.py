@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tadp.bench.service_load import free_port  # noqa: F401 (the tests' free port)
 from tadp.core.cloud_formats import read_cloud
 from tadp.runtime.openvino_backend import openvino_available
 
@@ -45,46 +46,14 @@ def voxel_indices(points: np.ndarray, batch: int = 0) -> np.ndarray:
     return np.concatenate([np.full((len(zyx), 1), batch), zyx], axis=1).astype(np.int32)
 
 
-def free_port() -> int:
-    """A loopback TCP port nobody listens on now."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
-def running_server(model: str, arguments: tuple[str, ...] = (), **settings: str):
-    """A real ``tadp serve`` process on a free loopback port, ready; ``settings`` as ``TADP_*`` variables
-    (``max_points="1000"`` sets ``TADP_MAX_POINTS``; one inference thread unless ``threads`` says otherwise).
-    Yields ``(base URL, process)``; stopped after (a process that already exited is left as it is). A server that
-    does not come up fails the test with the end of its output."""
-    import os
-    import subprocess
-    import sys
-    import tempfile
+def running_server(model: str, arguments: tuple[str, ...] = (), **settings):
+    """A real ``tadp serve`` process (:func:`tadp.bench.service_load.running_service`), one inference thread unless
+    ``threads`` says otherwise: ``(base URL, process)``."""
+    from tadp.bench.service_load import running_service
 
-    from tadp.bench.service_load import wait_until_ready
-
-    port = free_port()
-    env = dict(os.environ)
-    env.update({"TADP_MODEL_PATH": str(model), "TADP_PORT": str(port), "TADP_THREADS": "1", "TADP_LOG": "warning"})
-    env.update({f"TADP_{k.upper()}": str(v) for k, v in settings.items()})
-    with tempfile.TemporaryFile() as log:
-        process = subprocess.Popen([sys.executable, "-m", "tadp.cli", "serve", *arguments], env=env, stdout=log,
-                                   stderr=subprocess.STDOUT)
-        base = f"http://127.0.0.1:{port}"
-        try:
-            if not wait_until_ready(base, timeout_s=240):
-                log.seek(0)
-                pytest.fail(f"tadp serve {' '.join(arguments)} did not become ready: "
-                            + log.read().decode(errors="replace")[-2000:])
-            yield base, process
-        finally:
-            if process.poll() is None:
-                process.terminate()
-            process.wait(timeout=120)
+    with running_service(model, int(settings.pop("threads", 1)), arguments, **settings) as served:
+        yield served
 
 
 @contextmanager
