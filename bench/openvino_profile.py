@@ -9,6 +9,7 @@ onnxruntime. Run it in a spawned process that does no torch compute (see :mod:`t
 from __future__ import annotations
 
 import statistics
+import time
 
 import numpy as np
 
@@ -54,9 +55,10 @@ def stage_of_compiled_nodes(runtime_model, stage_of_file_node: dict[str, str]) -
 
 def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads: int, repeat: int,
                           precisions: tuple[str, ...] | None = None) -> dict:
-    """``{precision: {"stage_ms": {cloud: {stage: ms}}, "unattributed_ms": {cloud: ms}}}``: the median over
-    ``repeat`` runs after one warm-up of each stage's summed node time. ``precisions``: by default f32, and
-    bf16 where this CPU runs it."""
+    """``{precision: {"stage_ms": {cloud: {stage: ms}}, "unattributed_ms": {cloud: ms}, "run_ms": {cloud: ms}}}``:
+    the median over ``repeat`` runs after one warm-up of each stage's summed node time, and of the wall time of
+    those same profiled runs (``run_ms``: what the stages add up to, measured in the same window, so a slow spell
+    of the machine moves both). ``precisions``: by default f32, and bf16 where this CPU runs it."""
     import onnx
 
     from tadp.runtime.openvino_backend import compile_for_cpu, openvino_bf16_supported
@@ -71,12 +73,14 @@ def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads
         compiled = compile_for_cpu(profiling, threads, precision, profile=True).compiled
         stage_of_node = stage_of_compiled_nodes(compiled.get_runtime_model(), stage_of_file_node)
         request = compiled.create_infer_request()
-        result = {"stage_ms": {}, "unattributed_ms": {}}
+        result = {"stage_ms": {}, "unattributed_ms": {}, "run_ms": {}}
         for name, points in clouds.items():
             request.infer({"points": points})  # warm-up
-            runs = []
+            runs, walls = [], []
             for _ in range(repeat):
+                start = time.perf_counter()
                 request.infer({"points": points})
+                walls.append((time.perf_counter() - start) * 1e3)
                 totals, unattributed = dict.fromkeys(STAGE_NAMES, 0.0), 0.0
                 for node in request.profiling_info:
                     ms = node.real_time.total_seconds() * 1e3
@@ -88,5 +92,6 @@ def openvino_stage_worker(profiling: str, clouds: dict[str, np.ndarray], threads
                 runs.append((totals, unattributed))
             result["stage_ms"][name] = {s: statistics.median(r[0][s] for r in runs) for s in STAGE_NAMES}
             result["unattributed_ms"][name] = statistics.median(r[1] for r in runs)
+            result["run_ms"][name] = statistics.median(walls)
         out[precision] = result
     return out

@@ -160,28 +160,32 @@ def stage_subgraphs(original) -> tuple[dict, object]:
 
 
 def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
-    """``{cloud: {stage: ms}}``: each stage cut out of the graph and timed alone by the wall clock (the median of
-    :func:`stage_median_ms`, the eager stages' rule), fed what the whole graph computed for it. Unlike the
-    profiler's node times it carries no per-node profiling cost, and it is timed as the eager stages are: one
-    stage at a time."""
+    """``({cloud: {stage: ms}}, {cloud: ms})``: each stage cut out of the graph and timed alone by the wall clock
+    (the median of :func:`stage_median_ms`, the eager stages' rule), fed what the whole graph computed for it;
+    and the whole graph timed by the same rule right after them (what the stages add up to, in the same
+    window). Unlike the profiler's node times it carries no per-node profiling cost, and it is timed as the
+    eager stages are: one stage at a time."""
     subgraphs, feeding = stage_subgraphs(original)
     feeder = create_session(feeding.SerializeToString(), threads)
+    whole = create_session(original.SerializeToString(), threads)
     names = [o.name for o in feeder.get_outputs()]
     sessions = {stage: (create_session(model.SerializeToString(), threads), inputs)
                 for stage, (model, inputs) in subgraphs.items()}
-    out = {}
+    out, whole_ms = {}, {}
     for name, points in clouds.items():
         values = dict(zip(names, feeder.run(None, {"points": points})), points=points)
         out[name] = dict.fromkeys(STAGE_NAMES, 0.0)
         for stage, (session, inputs) in sessions.items():
             feeds = {tensor: values[tensor] for tensor in inputs}
             out[name][stage] = stage_median_ms(lambda: session.run(None, feeds), repeat)
-    return out
+        whole_ms[name] = stage_median_ms(lambda: whole.run(None, {"points": points}), repeat)
+    return out, whole_ms
 
 
 def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, repeat: int) -> dict:
     """Runs in a spawned process: end-to-end times of the production file, per-stage times of the profiled one
-    (the profiler's node times, and each stage cut out and timed alone: ``stage_alone_ms``),
+    (the profiler's node times, with the wall time of those profiled runs: ``profiled_run_ms``; and each stage
+    cut out and timed alone: ``stage_alone_ms``, with the whole graph timed alike: ``alone_whole_ms``),
     and the time of the sparse backbone's GEMM nodes alone (``sparse_gemm_ms``: the rest of that stage is the
     gathers that build their rows)."""
     import onnx
@@ -198,8 +202,8 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
     Path(optimized_path).unlink()
     sparse_gemms = {node.name for node in optimized.graph.node
                     if node.op_type in GEMM_OPS and stage_of_node.get(node.name) == "sparse backbone"}
-    out["stage_alone_ms"] = _stage_alone_ms(original, clouds, threads, repeat)
-    out["unattributed_ms"], out["sparse_gemm_ms"] = {}, {}
+    out["stage_alone_ms"], out["alone_whole_ms"] = _stage_alone_ms(original, clouds, threads, repeat)
+    out["unattributed_ms"], out["sparse_gemm_ms"], out["profiled_run_ms"] = {}, {}, {}
     for name, points in clouds.items():
         s = create_session(profiling, threads,
                            profile_prefix=os.path.join(tempfile.gettempdir(), f"tadp_profile_{os.getpid()}"))
@@ -210,6 +214,7 @@ def onnx_worker(production: str, profiling: str, clouds: dict, threads: int, rep
         profile.unlink()
         out["stage_ms"][name], out["unattributed_ms"][name] = stage_times(events, stage_of_node)
         out["sparse_gemm_ms"][name] = nodes_time(events, sparse_gemms)
+        out["profiled_run_ms"][name] = profiled_run_ms(events)
     return out
 
 
@@ -218,6 +223,14 @@ def _timed_runs(events: list[dict]) -> list[float]:
     with one run only, that run."""
     starts = sorted(e["ts"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run")
     return starts[1:] if len(starts) > 1 else starts[:1] or [0]
+
+
+def profiled_run_ms(events: list[dict]) -> float:
+    """The median wall time of the timed runs (as :func:`stage_times`) of one profiled session: what its stage
+    times add up to, measured in the same window, so a slow spell of the machine moves both alike."""
+    timed = set(_timed_runs(events))
+    return statistics.median([e["dur"] / 1e3 for e in events
+                              if e.get("cat") == "Session" and e["name"] == "model_run" and e["ts"] in timed] or [0.0])
 
 
 def _kernel_events(events: list[dict], timed: list[float]):

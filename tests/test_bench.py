@@ -25,12 +25,15 @@ def test_quick_benchmark(kitti_dir):
     assert row["onnx_ms"] > 0 and row["eager_ms"] > 0 and row["nms_ms"] >= 0
     assert set(row["onnx_stage_ms"]) == set(STAGES)
     assert row["onnx_stage_ms"]["index maps"] > 0 and row["onnx_stage_ms"]["voxelize"] > 0
-    # The profiled stages account for the graph's time (profiling adds overhead, so allow a wide band).
-    assert 0.3 * row["onnx_ms"] < sum(row["onnx_stage_ms"].values()) < 3 * row["onnx_ms"]
-    # Each stage cut out and timed alone by the wall clock: every stage of the graph, together about its time.
+    # The profiled stages account for the profiled runs' wall time, measured in the same runs (a slow spell of the
+    # other test worker moves both; against the end-to-end time of other runs it put them at 3.5x on CI). A
+    # node's kernel time runs inside its run; the sum of per-stage medians may pass the median run a little.
+    assert 0.5 * row["onnx_profiled_run_ms"] < sum(row["onnx_stage_ms"].values()) < 1.2 * row["onnx_profiled_run_ms"]
+    # Each stage cut out and timed alone by the wall clock: every stage of the graph, together about the whole
+    # graph timed by the same rule right after them (the cut adds each stage's own session overhead).
     alone = row["onnx_stage_alone_ms"]
     assert set(alone) == set(STAGES) and all(alone[s] > 0 for s in STAGES)
-    assert 0.3 * row["onnx_ms"] < sum(alone.values()) < 3 * row["onnx_ms"]
+    assert 0.5 * row["onnx_alone_whole_ms"] < sum(alone.values()) < 2 * row["onnx_alone_whole_ms"]
     # Every node onnxruntime runs is attributed, the ones it renamed (NCHWc convs, fusions, reorders) included.
     assert row["onnx_unattributed_ms"] <= 0.02 * sum(row["onnx_stage_ms"].values())
     assert np.isfinite(row["spconv_backbone_ms"]) and row["spconv_backbone_ms"] > 0
@@ -68,8 +71,10 @@ def test_quick_benchmark(kitti_dir):
             per_stage = stages["stage_ms"]["KITTI 000008"]
             assert set(per_stage) == set(STAGES) and per_stage["index maps"] > 0 and per_stage["neck"] > 0
             assert stages["unattributed_ms"]["KITTI 000008"] <= 0.02 * sum(per_stage.values())
-            ms = report["runtimes"][f"fp32 openvino {precision}"]["KITTI 000008"]
-            assert 0.3 * ms < sum(per_stage.values()) < 3 * ms
+            # Against the profiled runs' own wall time: OpenVINO's node counters add up to 1.35-1.45x it here
+            # (AVX2 EPYC, 1 thread, three runs of the worker), so the band is wider than onnxruntime's.
+            ms = stages["run_ms"]["KITTI 000008"]
+            assert 0.5 * ms < sum(per_stage.values()) < 2 * ms
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "GFLOP/s on real pairs" in table and "onnxruntime ms (stage alone)" in table
