@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first and pinned: the CPU wheel comes from local disk, any other spec pulls a CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,openvino,ray]'
+	$(BIN)/python -m pip install -q -e '.[dev,openvino,ray,ros,rerun]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -226,3 +226,11 @@ def difficulty(obj: KittiObject) -> int:
 def read_points(path: str | Path) -> np.ndarray:
     """A KITTI velodyne ``.bin``: ``[N, 4]`` float32 (x, y, z, reflectance)."""
     return read_bin(Path(path).read_bytes())
+
+
+def ground_truth_boxes(label_path: str | Path, calib: Calibration) -> tuple[np.ndarray, list[str]]:
+    """The labelled objects of a ``label_2`` file as LiDAR boxes: ``(boxes [N, 7] x, y, z, l, w, h, yaw,
+    their types)``; ``DontCare`` regions are left out (they are not objects)."""
+    objects = [o for o in read_labels(label_path) if o.type != "DontCare"]
+    boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in objects]).reshape(-1, 7), calib)
+    return boxes, [o.type for o in objects]

@@ -23,7 +23,7 @@ from .deps import AppState
 from .errors import install_error_handlers
 from .metrics import Metrics
 from .middleware import install_guard
-from .routes import detect_router, health_router, model_router, open_inference_router
+from .routes import detect_router, health_router, model_router, open_inference_router, viewer_router
 from .settings import Settings
 
 __all__ = ["create_app"]
@@ -54,6 +54,6 @@ def create_app(settings: Settings | None = None, detector: Detector | None = Non
     app.state.tadp = state
     install_error_handlers(app, state.metrics)
     install_guard(app, state)
-    for router in (health_router, model_router, detect_router, open_inference_router):
+    for router in (health_router, model_router, detect_router, open_inference_router, viewer_router):
         app.include_router(router)
     return app

@@ -48,6 +48,9 @@ class DetectResponse(BaseModel):
     model: ModelRef
     timing_ms: Timing
     kitti_labels: str | None = Field(None, description="KITTI label_2 lines, when a calibration was sent")
+    points: list[list[float]] | None = Field(
+        None, description="with return_points=N: up to N of the decoded points, [x, y, z, intensity] each "
+                          "(every k-th, in the cloud's order), for a viewer to draw")
 
 
 class ErrorBody(BaseModel):

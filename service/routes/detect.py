@@ -21,6 +21,7 @@ from ..schemas import DetectResponse, ErrorResponse
 router = APIRouter(dependencies=[Depends(require_api_key)])
 
 ERRORS = (400, 401, 408, 413, 415, 422, 503)
+MAX_RETURNED_POINTS = 200_000
 
 
 def request_body_doc() -> dict:
@@ -40,7 +41,10 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
                                         description="float32 values per point (application/octet-stream)"),
                  score_threshold: float | None = Query(None, ge=0, le=1),
                  nms_iou: float | None = Query(None, ge=0, le=1),
-                 max_detections: int | None = Query(None, ge=1, le=1000)):
+                 max_detections: int | None = Query(None, ge=1, le=1000),
+                 return_points: int = Query(0, ge=0, le=MAX_RETURNED_POINTS,
+                                            description="also return up to this many of the decoded points "
+                                                        "(every k-th) for drawing; 0: none")):
     settings = state.settings
     started = time.perf_counter()
     extra = detector.metadata.point_columns[4:]  # what the model reads after x, y, z, intensity
@@ -64,4 +68,15 @@ async def detect(request: Request, detector: Detector = Depends(get_detector), s
         model={"name": meta.preset, "version": meta.versions.get("tadp", ""), "sha256": detector.sha256},
         timing_ms={"decode": (decoded - started) * 1e3, "inference": result.timing_ms["inference"],
                    "nms": result.timing_ms["nms"]},
-        kitti_labels=result.kitti_labels(calib) if calib is not None else None)
+        kitti_labels=result.kitti_labels(calib) if calib is not None else None,
+        points=returned_points(cloud.points, return_points) if return_points else None)
+
+
+def returned_points(points, most: int) -> list[list[float]]:
+    """Every k-th point (k = ceil(N / most)) as ``[x, y, z, intensity]``, rounded to the millimetre."""
+    import numpy as np
+
+    step = max(1, -(-len(points) // most))
+    chosen = np.asarray(points[::step, :4], dtype=np.float64)
+    chosen = chosen[np.isfinite(chosen).all(axis=1)]
+    return np.round(chosen, 3).tolist()

@@ -58,6 +58,31 @@ def _calibration(calib_path: str | None, cloud: str):
     return Calibration.from_file(calib / f"{Path(cloud).stem}.txt" if calib.is_dir() else calib)
 
 
+def _open_recording(args):
+    if not getattr(args, "rerun", None):
+        return None
+    from tadp.runtime.recording import RerunRecording
+
+    try:
+        return RerunRecording(args.rerun, colour_by=args.colour_by)
+    except ImportError as error:
+        raise SystemExit(f"tadp: --rerun: {error}") from None
+
+
+def _ground_truth(args, cloud: str | Path, calib: str | None = None):
+    """The labelled boxes of ``cloud`` (``--labels DIR/<stem>.txt``, in LiDAR coordinates through ``--calib``),
+    or None where it has no label file."""
+    from tadp.core.kitti import ground_truth_boxes
+
+    label = Path(args.labels) / f"{Path(cloud).stem}.txt"
+    if not label.is_file():
+        return None
+    calib = calib or args.calib
+    if calib is None:
+        raise SystemExit("tadp: --labels needs --calib (KITTI labels are in the camera frame)")
+    return ground_truth_boxes(label, _calibration(calib, cloud))
+
+
 def _detect(args: argparse.Namespace) -> int:
     from tadp.core.cloud_formats import read_cloud
 
@@ -70,6 +95,7 @@ def _detect(args: argparse.Namespace) -> int:
         iterator = tqdm(files, desc="detect", unit="cloud")
     extra = tuple(getattr(pipeline.backend, "point_columns", ())[4:])  # read after x, y, z, intensity
     results = []
+    recording = _open_recording(args)
     for path in iterator:
         points = read_cloud(path, point_dim=args.point_dim, extra_columns=extra)
         result = pipeline.detect(points, args.score_threshold, args.nms_iou, args.max_detections)
@@ -80,12 +106,18 @@ def _detect(args: argparse.Namespace) -> int:
             out = Path(args.kitti_labels)
             out.mkdir(parents=True, exist_ok=True)
             (out / f"{Path(path).stem}.txt").write_text(result.kitti_labels(_calibration(args.calib, path)))
+        truth = _ground_truth(args, path) if args.labels else None
         if args.png:
             from tadp.core.pictures import draw_bev
 
             out = Path(args.png)
             out.mkdir(parents=True, exist_ok=True)
-            draw_bev(points, result.boxes, out / f"{Path(path).stem}.png")
+            draw_bev(points, result.boxes, out / f"{Path(path).stem}.png", ground_truth=truth,
+                     title=Path(path).name)
+        if recording is not None:
+            recording.log_frame(points, [b.as_dict() for b in result.boxes], truth)
+    if recording is not None:
+        recording.close()
     from tadp.core.pipeline import BOX_SCHEMA
 
     text = json.dumps({"box_schema": BOX_SCHEMA, "model": model_name, "backend": pipeline.backend.name,
@@ -100,10 +132,15 @@ def _detect(args: argparse.Namespace) -> int:
 
 
 def _detect_batch(args: argparse.Namespace) -> int:
+    from tadp.runtime.bags import is_bag
     from tadp.runtime.batch import BatchOptions, LocalRunner, detect_batch
 
     if not Path(args.onnx).exists():
         raise SystemExit(f"tadp detect-batch: {args.onnx} does not exist; run `make export` or pass --onnx")
+    if is_bag(args.input_dir):
+        return _detect_bag(args)
+    if args.topic is not None:
+        raise SystemExit(f"tadp detect-batch: --topic is for ROS bags; {args.input_dir} is not one")
     if not Path(args.input_dir).is_dir():
         raise SystemExit(f"tadp detect-batch: {args.input_dir} is not a folder")
     if args.address and not args.ray:
@@ -149,6 +186,70 @@ def _detect_batch(args: argparse.Namespace) -> int:
         raise SystemExit(f"tadp detect-batch: {error}") from None
     report = summary.as_dict()
     report["labels"] = options.calib_dir is not None
+    if args.rerun:
+        report["rerun"] = _record_folder(args, options, calib)
+    print(json.dumps(report, indent=1))
+    return 1 if summary.failed else 0
+
+
+def _record_folder(args, options, calib: str | None) -> str:
+    """The Rerun recording of a finished folder: each cloud done, read again, with its JSON's boxes."""
+    from tadp.core.cloud_formats import read_cloud
+    from tadp.runtime.batch import cloud_files
+
+    recording = _open_recording(args)
+    with recording:
+        for sequence, path in enumerate(cloud_files(args.input_dir)):
+            record = Path(args.out) / "json" / f"{path.stem}.json"
+            if record.is_file():
+                points = read_cloud(path, point_dim=options.point_dim)
+                recording.log_frame(points, json.loads(record.read_text())["boxes"],
+                                    _ground_truth(args, path, calib) if args.labels else None, sequence=sequence)
+    return str(args.rerun)
+
+
+def _detect_bag(args: argparse.Namespace) -> int:
+    """``detect-batch`` over a ROS bag (:mod:`tadp.runtime.bag_batch`)."""
+    from tadp.runtime.bag_batch import detect_bag
+    from tadp.runtime.bags import BagError
+    from tadp.runtime.batch import BatchOptions
+
+    if args.topic is None:
+        raise SystemExit(f"tadp detect-batch: {args.input_dir} is a ROS bag: name its PointCloud2 topic with --topic")
+    if args.ray or args.workers != 1:
+        raise SystemExit("tadp detect-batch: a bag is read in order by one process (--threads sets its threads); "
+                         "--ray and --workers are for folders")
+    if args.labels:
+        raise SystemExit("tadp detect-batch: --labels is for folders of KITTI clouds, not bags")
+    try:
+        scale = args.intensity_scale if args.intensity_scale == "auto" else float(args.intensity_scale)
+    except ValueError:
+        raise SystemExit(f"tadp detect-batch: --intensity-scale is auto or a number, not {args.intensity_scale!r}") \
+            from None
+    options = BatchOptions(model_path=str(args.onnx), threads=args.threads or (os.cpu_count() or 1),
+                           runtime=args.runtime, precision=args.precision, score_threshold=args.score_threshold,
+                           nms_iou=args.nms_iou, max_detections=args.max_detections)
+    recording = _open_recording(args)
+    on_frame = None
+    if recording is not None:
+        on_frame = lambda index, time_ns, points, boxes: recording.log_frame(  # noqa: E731
+            points, boxes, sequence=index, time_ns=time_ns)
+    progress = None
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        progress = partial(tqdm, desc="detect-batch", unit="message")
+    try:
+        summary = detect_bag(args.input_dir, args.out, options, args.topic, scale, overwrite=args.overwrite,
+                             progress=progress, on_frame=on_frame)
+    except (BagError, ImportError) as error:
+        raise SystemExit(f"tadp detect-batch: {error}") from None
+    finally:
+        if recording is not None:
+            recording.close()
+    report = json.loads((Path(args.out) / "summary.json").read_text())
+    if recording is not None:
+        report["rerun"] = str(args.rerun)
     print(json.dumps(report, indent=1))
     return 1 if summary.failed else 0
 
@@ -175,6 +276,17 @@ def _eval(args: argparse.Namespace) -> int:
           f"{summary['min_iou']}; {summary['false_positives']} false positives")
     write_reports((args.json, json.dumps(results, indent=2)))
     return 0
+
+
+def _add_picture_options(parser, png: bool = True) -> None:
+    parser.add_argument("--rerun", default=None, metavar="OUT.rrd",
+                        help="write a Rerun recording: points, detections and labelled boxes, a step per cloud "
+                             "(pip install 'tadp[rerun]')")
+    parser.add_argument("--colour-by", choices=["height", "intensity"], default="height",
+                        help="--rerun: point colours")
+    parser.add_argument("--labels", default=None, metavar="DIR",
+                        help="KITTI label_2 files named as the clouds: ground truth in the "
+                             + ("picture and " if png else "") + "recording (needs --calib)")
 
 
 def register(commands) -> None:
@@ -204,15 +316,26 @@ def register(commands) -> None:
     detect.add_argument("--kitti-labels", default=None, help="write KITTI label files here (needs --calib)")
     detect.add_argument("--calib", default=None, help="a KITTI calib file, or a folder of them named as the inputs")
     detect.add_argument("--png", default=None, help="draw a bird's-eye picture of each cloud here")
+    _add_picture_options(detect)
     detect.set_defaults(run=_detect)
 
 
     batch = commands.add_parser(
-        "detect-batch", help="detect every cloud of a folder: JSON and KITTI labels per file, resumable, in parallel",
-        description="Writes OUT/json/<stem>.json (and OUT/label_2/<stem>.txt with a calibration) per cloud, "
-                    "OUT/errors.jsonl and OUT/summary.json. Clouds already done are skipped; a failing cloud is "
-                    "recorded and the rest go on (exit code 1 if any failed).")
-    batch.add_argument("input_dir", help=f"folder of clouds ({suffixes})")
+        "detect-batch", help="detect every cloud of a folder or every PointCloud2 of a ROS bag: JSON (and KITTI "
+                             "labels or an output bag) per cloud, resumable",
+        description="A folder: writes OUT/json/<stem>.json (and OUT/label_2/<stem>.txt with a calibration) per "
+                    "cloud. A ROS 2 bag folder (sqlite3 or MCAP) or a ROS 1 .bag with --topic: OUT/json/<index>.json "
+                    "per message and the detections as a bag of the same kind (OUT/detections or "
+                    "OUT/detections.bag: visualization_msgs/MarkerArray on /tadp/markers, "
+                    "vision_msgs/Detection3DArray on /tadp/detections). Both write OUT/errors.jsonl and "
+                    "OUT/summary.json. What is done already is skipped; a failing cloud or message is recorded "
+                    "and the rest go on (exit code 1 if any failed).")
+    batch.add_argument("input_dir", metavar="INPUT",
+                       help=f"folder of clouds ({suffixes}), ROS 2 bag folder, or ROS 1 .bag file")
+    batch.add_argument("--topic", default=None, help="a bag's sensor_msgs/PointCloud2 topic, e.g. /points")
+    batch.add_argument("--intensity-scale", default="auto", metavar="auto|FACTOR",
+                       help="a bag's intensity -> the model's reflectance (0-1): auto divides integer fields by "
+                            "their type's maximum and float fields above 1 by 255 (or 65535); a number multiplies")
     batch.add_argument("--out", required=True, help="output folder (also the job's state, for resuming)")
     batch.add_argument("--onnx", default=DEFAULT_ONNX)
     batch.add_argument("--workers", type=int, default=1,
@@ -232,6 +355,7 @@ def register(commands) -> None:
     batch.add_argument("--address", default=None,
                        help="with --ray: an existing cluster (auto, HOST:6379, ray://HOST:10001); default: a local "
                        "one. The folders must be visible to every node")
+    _add_picture_options(batch, png=False)
     batch.set_defaults(run=_detect_batch)
 
 
