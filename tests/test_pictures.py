@@ -100,3 +100,32 @@ def test_rerun_recording_holds_points_detections_and_ground_truth_per_frame(dete
         assert list(rows["/lidar/ground_truth"][index]["Boxes3D:labels"]) == kinds
         np.testing.assert_allclose(np.array(rows["/lidar/ground_truth"][index]["Boxes3D:half_sizes"]).reshape(-1, 3),
                                    truth[:, 3:6] / 2, atol=1e-5)
+
+
+def test_detect_batch_records_a_folder_with_its_json_boxes(shipped_onnx, kitti_dir, tmp_path, capsys):
+    pytest.importorskip("rerun", reason="Rerun recordings need rerun-sdk: pip install 'tadp[rerun]'")
+    import shutil
+
+    from rerun.chunk import RrdReader
+
+    clouds = tmp_path / "velodyne"
+    clouds.mkdir()
+    for frame in FRAMES:
+        shutil.copy(kitti_dir / "velodyne" / f"{frame}.bin", clouds / f"{frame}.bin")
+    out = tmp_path / "out"
+    assert main(["detect-batch", str(clouds), "--out", str(out), "--onnx", str(shipped_onnx[0]), "--threads", "1",
+                 "--no-labels", "--rerun", str(tmp_path / "batch.rrd"), "--labels", str(kitti_dir / "label_2"),
+                 "--calib", str(kitti_dir / "calib")]) == 0
+    assert json.loads(capsys.readouterr().out)["rerun"] == str(tmp_path / "batch.rrd")
+    counts: dict[str, dict[int, int]] = {}
+    for chunk in RrdReader(tmp_path / "batch.rrd").stream():
+        table = chunk.to_record_batch().to_pydict()
+        if "Boxes3D:centers" in table:
+            for frame, centres in zip(table["frame"], table["Boxes3D:centers"]):
+                counts.setdefault(str(chunk.entity_path), {})[frame] = len(centres)
+    for index, frame in enumerate(sorted(FRAMES)):  # the folder's clouds in name order
+        boxes = json.loads((out / "json" / f"{frame}.json").read_text())["boxes"]
+        assert counts["/lidar/detections"][index] == len(boxes)
+        kinds = ground_truth_boxes(kitti_dir / "label_2" / f"{frame}.txt",
+                                   Calibration.from_file(kitti_dir / "calib" / f"{frame}.txt"))[1]
+        assert counts["/lidar/ground_truth"][index] == len(kinds)
