@@ -20,6 +20,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from tadp.core.pictures import CLASS_COLOURS
+
 __all__ = ["BagError", "CloudMessage", "is_bag", "bag_kind", "read_cloud_messages", "BagWriter",
            "VISION_MSGS", "MARKERS_TOPIC", "DETECTIONS_TOPIC", "build_message"]
 
@@ -152,10 +154,6 @@ _NUMPY_OF = {"bool": np.bool_, "int8": np.int8, "uint8": np.uint8, "byte": np.ui
              "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64,
              "uint64": np.uint64, "float32": np.float32, "float64": np.float64}
 
-# Marker colours (RGBA 0-1) by class index; the last is for classes past the table.
-_COLOURS = [(0.10, 0.85, 0.25), (1.0, 0.55, 0.10), (0.20, 0.60, 1.0), (0.95, 0.25, 0.85), (0.9, 0.9, 0.2)]
-
-
 def _yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
     return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
 
@@ -226,7 +224,8 @@ class BagWriter:
         markers = [build_message(ts, "visualization_msgs/msg/Marker", header=header, ns="tadp", id=0, action=3)]
         detections = []
         for k, box in enumerate(boxes):
-            r, g, b = _COLOURS[min(int(box.get("class_index", 0)), len(_COLOURS) - 1)]
+            class_colour = CLASS_COLOURS[min(int(box.get("class_index", 0)), len(CLASS_COLOURS) - 1)]
+            r, g, b = (v / 255 for v in class_colour)
             colour = build_message(ts, "std_msgs/msg/ColorRGBA", r=r, g=g, b=b, a=0.45)
             markers.append(build_message(ts, "visualization_msgs/msg/Marker", header=header, ns="tadp/boxes",
                                          id=k, type=1, action=0, pose=self._pose(box), scale=self._size(box),
