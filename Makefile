@@ -46,13 +46,13 @@ serve: $(ONNX)
 BENCH_PRESETS ?= tadp_lite_kitti_car tadp_kitti_car
 bench: $(STAMP)
 	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
-	  --json artifacts/bench.json --markdown artifacts/bench.md
+	  --json artifacts/bench.json --markdown artifacts/bench.md --page docs/performance.md
 
 # The shipped checkpoint's recipe (see the model card in README.md): data, then the run (bf16 where the CPU has
 # it). It resumes from runs/$(PRESET)/last.safetensors (weights, optimizer moments, position in the epoch), so it
 # can be run in parts.
 TRAIN_MINUTES ?= 600
-# auto: bf16 where the CPU has native bf16 (AMX, AVX-512 BF16), else fp32 (emulated bf16 is ~5x slower).
+# auto: bf16 where the CPU has native bf16 (AMX, AVX-512 BF16), else f32 (emulated bf16 is ~5x slower).
 TRAIN_PRECISION ?= auto
 train: $(STAMP)
 	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000 --keep-current
@@ -73,8 +73,9 @@ card: $(ONNX)
 	  --calib runs/synth/val/calib --json runs/card/val.json
 	$(BIN)/tadp eval --gt runs/synth/val --pred runs/card/val --json runs/card/val-eval.json
 	$(BIN)/tadp detect $(TADP_KITTI_DIR)/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/kitti \
-	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png
+	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png --labels $(TADP_KITTI_DIR)/label_2
 	$(BIN)/tadp eval --gt $(TADP_KITTI_DIR) --pred runs/card/kitti --json runs/card/kitti-eval.json
 	$(BIN)/tadp export --preset $(PRESET) --precision int8 --out $(INT8)
 	$(BIN)/tadp accuracy --onnx $(ONNX) --int8 $(INT8) --val runs/synth/val --json runs/card/accuracy.json \
 	  --markdown runs/card/accuracy.md
+	$(BIN)/tadp card --runs runs/card --onnx $(ONNX) --preset $(PRESET) --out docs/model-card.md

@@ -29,7 +29,7 @@ __all__ = ["Combination", "combinations", "matched_share", "compare_runtimes", "
 
 @dataclass(frozen=True)
 class Combination:
-    file: str  # "fp32" or "int8"
+    file: str  # "f32" or "int8"
     runtime: str
     precision: str
 
@@ -80,7 +80,7 @@ def _detect_all(detector, clouds: dict[str, np.ndarray]) -> tuple[dict, list[flo
 
 def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_dir: str | Path | None = None,
                      val_frames: int | None = None, threads: int = 2, openvino: bool | None = None) -> dict:
-    """The table of the module docstring. ``files``: ``{"fp32": path, "int8": path}`` (int8 optional)."""
+    """The table of the module docstring. ``files``: ``{"f32": path, "int8": path}`` (int8 optional)."""
     from tadp.runtime.detector import Detector
     from tadp.runtime.openvino_backend import cpu_capabilities, openvino_available, openvino_bf16_supported
 

@@ -8,6 +8,19 @@ __all__ = ["to_markdown"]
 
 
 def to_markdown(report: dict) -> str:
+    """Every section the report has data for, in order: machine and end-to-end table, stages, the sparse
+    backbone's GEMMs, runtimes, OpenVINO's stages, the service."""
+    lines = _summary(report) + _stages(report) + _sparse_gemms(report)
+    if "runtimes" in report:
+        lines += _runtimes(report)
+    if "openvino_stages" in report:
+        lines += _openvino_stages(report)
+    if "service" in report:
+        lines += _service(report["service"])
+    return "\n".join(lines)
+
+
+def _summary(report: dict) -> list[str]:
     peak = report["gemm_peak_gflops"]
     both = report.get("gemm_peak_measurements_gflops")
     measured = f" (the better of {both[0]:.0f} before and {both[1]:.0f} after the timings)" if both else ""
@@ -25,12 +38,17 @@ def to_markdown(report: dict) -> str:
         lines.append(f"| {name} | {r['points']} | {r['voxels']} | {r['onnx_ms']:.0f} | {r['eager_ms']:.0f} | "
                      f"{r['speedup_onnx_vs_eager']:.2f}x | {r['nms_ms']:.1f} | "
                      f"{'-' if sp is None else f'{sp:.0f}'} | {'-' if ours is None else f'{ours:.0f}'} |")
-    lines += ["", "Per stage (ms; GFLOP executed; achieved GFLOP/s in onnxruntime, on the profiler's time). onnxruntime "
-                  "twice: the profiler's node times within whole-graph runs, and the stage cut out of the graph and "
-                  "timed alone by the wall clock, as each eager stage is timed:", "",
-              "| cloud | stage | onnxruntime ms (profiler) | onnxruntime ms (stage alone) | PyTorch eager ms | "
-              "alone / eager | GFLOP | onnxruntime GFLOP/s | % of GEMM peak |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _stages(report: dict) -> list[str]:
+    peak = report["gemm_peak_gflops"]
+    lines = ["", "Per stage (ms; GFLOP executed; achieved GFLOP/s in onnxruntime, on the profiler's time). onnxruntime "
+                 "twice: the profiler's node times within whole-graph runs, and the stage cut out of the graph and "
+                 "timed alone by the wall clock, as each eager stage is timed:", "",
+             "| cloud | stage | onnxruntime ms (profiler) | onnxruntime ms (stage alone) | PyTorch eager ms | "
+             "alone / eager | GFLOP | onnxruntime GFLOP/s | % of GEMM peak |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in report["clouds"].items():
         alone_ms = r.get("onnx_stage_alone_ms", {})
         for stage in STAGE_NAMES:
@@ -42,11 +60,16 @@ def to_markdown(report: dict) -> str:
             lines.append(f"| {name} | {stage} | {onnx_ms:.1f} | {'-' if alone is None else f'{alone:.1f}'} | "
                          f"{'-' if eager is None else f'{eager:.1f}'} | {ratio} | {gflop:.2f} | {rate:.0f} | "
                          f"{100 * rate / peak:.0f}% |")
-    lines += ["", "Sparse backbone in onnxruntime: its GEMM nodes apart from the gathers that build their rows; GFLOP/s "
-                  "on the FLOPs the GEMMs execute (every tap, empty ones multiply a zero row) and on the real "
-                  "neighbour pairs only (what spconv executes):", "",
-              "| cloud | stage ms | GEMM nodes ms | gathers and the rest ms | GEMM GFLOP | GEMM GFLOP/s | % of GEMM peak "
-              "| real-pair GFLOP | GFLOP/s on real pairs |", "|---|---|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _sparse_gemms(report: dict) -> list[str]:
+    peak = report["gemm_peak_gflops"]
+    lines = ["", "Sparse backbone in onnxruntime: its GEMM nodes apart from the gathers that build their rows; GFLOP/s "
+                 "on the FLOPs the GEMMs execute (every tap, empty ones multiply a zero row) and on the real "
+                 "neighbour pairs only (what spconv executes):", "",
+             "| cloud | stage ms | GEMM nodes ms | gathers and the rest ms | GEMM GFLOP | GEMM GFLOP/s | % of GEMM peak "
+             "| real-pair GFLOP | GFLOP/s on real pairs |", "|---|---|---|---|---|---|---|---|---|"]
     for name, r in report["clouds"].items():
         stage_ms, gemm_ms = r["onnx_stage_ms"].get("sparse backbone", 0.0), r.get("sparse_gemm_onnx_ms", 0.0)
         gflop, real = r["gflop"].get("sparse backbone", 0.0), r.get("sparse_real_pair_gflop", 0.0)
@@ -54,41 +77,49 @@ def to_markdown(report: dict) -> str:
         real_rate = real / (gemm_ms / 1e3) if gemm_ms > 0 else 0.0
         lines.append(f"| {name} | {stage_ms:.1f} | {gemm_ms:.1f} | {stage_ms - gemm_ms:.1f} | {gflop:.2f} | "
                      f"{rate:.0f} | {100 * rate / peak:.0f}% | {real:.2f} | {real_rate:.0f} |")
-    if "runtimes" in report:
-        combos = report["runtimes"]
-        clouds = list(next(iter(combos.values()))) if combos else []
-        base = combos.get("fp32 onnxruntime f32", {})
-        lines += ["", "File x runtime x precision (graph end to end, ms; speed-up against the float32 file in "
-                      "onnxruntime):", "", "| cloud | " + " | ".join(combos) + " |", "|---|" + "---|" * len(combos)]
-        for cloud in clouds:
-            cells = [f"{ms[cloud]:.0f} ({base[cloud] / ms[cloud]:.2f}x)" if cloud in base else f"{ms[cloud]:.0f}"
-                     for ms in combos.values()]
-            lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
-        for combo, why in report.get("runtimes_unavailable", {}).items():
-            lines += ["", f"Not timed, `{combo}`: {why}"]
-    if "openvino_stages" in report:
-        precisions = report["openvino_stages"]
-        lines += ["", "OpenVINO per stage (float32 file; ms, median of the node counters over the timed runs; "
-                      "onnxruntime's from the table above):", "",
-                  "| cloud | stage | onnxruntime f32 ms | " + " | ".join(f"openvino {p} ms" for p in precisions) + " |",
-                  "|---|---|---|" + "---|" * len(precisions)]
-        for cloud in next(iter(precisions.values()))["stage_ms"]:
-            for stage in STAGE_NAMES:
-                onnx_ms = report["clouds"].get(cloud, {}).get("onnx_stage_ms", {}).get(stage)
-                cells = [f"{p['stage_ms'][cloud][stage]:.1f}" for p in precisions.values()]
-                lines.append(f"| {cloud} | {stage} | {'-' if onnx_ms is None else f'{onnx_ms:.1f}'} | "
-                             + " | ".join(cells) + " |")
-    if "service" in report:
-        s = report["service"]
-        lines += ["", f"Service (real uvicorn process, one frame per request, default settings; peak RSS "
-                      f"{s['peak_rss_mb']:.0f} MB):",
-                  "", "| clients | p50 ms | p95 ms | p99 ms | requests/s |", "|---|---|---|---|---|"]
-        for clients in ("1", "2", "4"):
-            c = s[clients]
-            lines.append(f"| {clients} | {c['p50_ms']:.0f} | {c['p95_ms']:.0f} | {c['p99_ms']:.0f} | "
-                         f"{c['requests_per_s']:.2f} |")
-        if "mixed_rss_mb" in s:
-            lines += ["", f"Resident memory after each round of {s['mixed_requests_per_round']} requests from 4 "
-                          f"clients over mixed cloud sizes (every frame whole, halved, at a tenth): "
-                          + " / ".join(f"{mb:.0f}" for mb in s["mixed_rss_mb"]) + " MB."]
-    return "\n".join(lines)
+    return lines
+
+
+def _runtimes(report: dict) -> list[str]:
+    combos = report["runtimes"]
+    clouds = list(next(iter(combos.values()))) if combos else []
+    base = combos.get("f32 onnxruntime f32", {})
+    lines = ["", "File x runtime x precision (graph end to end, ms; speed-up against the float32 file in "
+                 "onnxruntime):", "", "| cloud | " + " | ".join(combos) + " |", "|---|" + "---|" * len(combos)]
+    for cloud in clouds:
+        cells = [f"{ms[cloud]:.0f} ({base[cloud] / ms[cloud]:.2f}x)" if cloud in base else f"{ms[cloud]:.0f}"
+                 for ms in combos.values()]
+        lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
+    for combo, why in report.get("runtimes_unavailable", {}).items():
+        lines += ["", f"Not timed, `{combo}`: {why}"]
+    return lines
+
+
+def _openvino_stages(report: dict) -> list[str]:
+    precisions = report["openvino_stages"]
+    lines = ["", "OpenVINO per stage (float32 file; ms, median of the node counters over the timed runs; "
+                 "onnxruntime's from the table above):", "",
+             "| cloud | stage | onnxruntime f32 ms | " + " | ".join(f"openvino {p} ms" for p in precisions) + " |",
+             "|---|---|---|" + "---|" * len(precisions)]
+    for cloud in next(iter(precisions.values()))["stage_ms"]:
+        for stage in STAGE_NAMES:
+            onnx_ms = report["clouds"].get(cloud, {}).get("onnx_stage_ms", {}).get(stage)
+            cells = [f"{p['stage_ms'][cloud][stage]:.1f}" for p in precisions.values()]
+            lines.append(f"| {cloud} | {stage} | {'-' if onnx_ms is None else f'{onnx_ms:.1f}'} | "
+                         + " | ".join(cells) + " |")
+    return lines
+
+
+def _service(s: dict) -> list[str]:
+    lines = ["", f"Service (real uvicorn process, one frame per request, default settings; peak RSS "
+                 f"{s['peak_rss_mb']:.0f} MB):",
+             "", "| clients | p50 ms | p95 ms | p99 ms | requests/s |", "|---|---|---|---|---|"]
+    for clients in ("1", "2", "4"):
+        c = s[clients]
+        lines.append(f"| {clients} | {c['p50_ms']:.0f} | {c['p95_ms']:.0f} | {c['p99_ms']:.0f} | "
+                     f"{c['requests_per_s']:.2f} |")
+    if "mixed_rss_mb" in s:
+        lines += ["", f"Resident memory after each round of {s['mixed_requests_per_round']} requests from 4 "
+                      f"clients over mixed cloud sizes (every frame whole, halved, at a tenth): "
+                      + " / ".join(f"{mb:.0f}" for mb in s["mixed_rss_mb"]) + " MB."]
+    return lines

@@ -67,12 +67,12 @@ def machine_description() -> dict:
 
 def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndarray], threads: int = 2,
                   repeat: int = 5, quick: bool = False, service_requests: int = 10, runtimes: bool = True) -> dict:
+    """The whole report of one preset: the GEMM peak before and after, onnxruntime's end-to-end and per-stage
+    times (and every runtime x precision with ``runtimes``), PyTorch eager and spconv per cloud, the service."""
     import torch
 
-    from tadp.core.nms import rotated_nms
     from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
-    from tadp.models.info import sparse_pair_flops, stage_costs
 
     torch.set_num_threads(threads)
     model = build_model(preset, checkpoint)
@@ -80,66 +80,20 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
                     "machine": machine_description(),
                     "command": "tadp bench" + (" --quick" if quick else "")}
     peak_before = gemm_peak(threads)
-    first = next(iter(frames))
-    frame_points = frames[first]
-    # Scaling clouds: the largest frame cropped to growing radii.
-    biggest = max(frames.values(), key=len)
-    radius = np.hypot(biggest[:, 0], biggest[:, 1])
-    order = np.argsort(radius)
-    sizes = [5000, 20000, 60000, 120000] if not quick else [5000]
-    scale_clouds = {f"{n // 1000}k points": biggest[order[:min(n, len(order))]] for n in sizes}
-    clouds = {**frames, **scale_clouds}
-
+    frame_points = next(iter(frames.values()))
+    clouds = {**frames, **_scaling_clouds(frames, quick)}
     with tempfile.TemporaryDirectory() as tmp:
         production, profiling = str(Path(tmp) / "model.onnx"), str(Path(tmp) / "profiling.onnx")
         export_onnx(model, production, frame_points, checkpoint=checkpoint, unsimplified_copy=profiling)
-        files = {"fp32": production}
+        files = {"f32": production}
         if runtimes:
             from tadp.export.quantize import calibration_clouds, quantize_int8
 
             files["int8"] = str(Path(tmp) / "model.int8.onnx")
             quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16), scope="all")
-        with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
-            onnx_times = pool.submit(onnx_worker, production, profiling, clouds, threads, repeat).result()
-            if runtimes:
-                from tadp.runtime.openvino_backend import openvino_available
-
-                report["runtimes"], unavailable = pool.submit(runtime_worker, files, frames, threads,
-                                                              repeat).result()
-                if unavailable:
-                    report["runtimes_unavailable"] = unavailable
-                if openvino_available():
-                    report["openvino_stages"] = pool.submit(openvino_stage_worker, profiling, frames, threads,
-                                                            repeat).result()
-
-        rows = {}
-        for name, points in clouds.items():
-            tensor = torch.from_numpy(points)
-            costs = {c.name: c for c in stage_costs(model, tensor)}
-            with torch.no_grad():
-                features, coords = model.voxelize(tensor)
-                indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
-                eager = median_ms(lambda: model.predict(tensor), repeat)
-                boxes, scores, _ = (t.numpy() for t in model.predict(tensor))
-            nms_ms = median_ms(lambda: rotated_nms(boxes, scores, model.config.post.nms_iou,
-                                                    model.config.post.max_detections), repeat)
-            row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
-                   "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
-                   "onnx_stage_ms": onnx_times["stage_ms"][name],
-                   "onnx_profiled_run_ms": onnx_times["profiled_run_ms"][name],
-                   "onnx_stage_alone_ms": onnx_times["stage_alone_ms"][name],
-                   "onnx_alone_whole_ms": onnx_times["alone_whole_ms"][name],
-                   "onnx_unattributed_ms": onnx_times["unattributed_ms"][name],
-                   "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
-                   "gflop": {k: c.flops / 1e9 for k, c in costs.items()},
-                   "sparse_gemm_onnx_ms": onnx_times["sparse_gemm_ms"][name],
-                   "sparse_real_pair_gflop": sparse_pair_flops(model, tensor) / 1e9}
-            row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]
-            if name in frames:
-                row["spconv_backbone_ms"], row["ours_torch_backbone_1thread_ms"] = backbone_vs_spconv(
-                    model, features, indices, repeat)
-            rows[name] = row
-        report["clouds"] = rows
+        onnx_times = _runtime_timings(report, files, profiling, clouds, frames, threads, repeat, runtimes)
+        report["clouds"] = {name: _cloud_row(model, points, onnx_times, name, name in frames, repeat)
+                            for name, points in clouds.items()}
         if service_requests:
             # Mixed sizes for the memory phase: every real frame whole, halved and at a tenth.
             rng = np.random.default_rng(0)
@@ -151,3 +105,64 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
     report["gemm_peak_measurements_gflops"] = [peak_before, gemm_peak(threads)]
     report["gemm_peak_gflops"] = max(report["gemm_peak_measurements_gflops"])
     return report
+
+
+def _scaling_clouds(frames: dict[str, np.ndarray], quick: bool) -> dict[str, np.ndarray]:
+    """The largest frame cropped to growing radii: ``{"5k points": ..., ...}``."""
+    biggest = max(frames.values(), key=len)
+    order = np.argsort(np.hypot(biggest[:, 0], biggest[:, 1]))
+    sizes = [5000, 20000, 60000, 120000] if not quick else [5000]
+    return {f"{n // 1000}k points": biggest[order[:min(n, len(order))]] for n in sizes}
+
+
+def _runtime_timings(report: dict, files: dict, profiling: str, clouds: dict, frames: dict, threads: int,
+                     repeat: int, runtimes: bool) -> dict:
+    """onnxruntime's times in a spawned process (:func:`onnx_worker`, returned); with ``runtimes``, every file
+    x runtime x precision and OpenVINO's stages into ``report``."""
+    with ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        onnx_times = pool.submit(onnx_worker, files["f32"], profiling, clouds, threads, repeat).result()
+        if runtimes:
+            from tadp.runtime.openvino_backend import openvino_available
+
+            report["runtimes"], unavailable = pool.submit(runtime_worker, files, frames, threads, repeat).result()
+            if unavailable:
+                report["runtimes_unavailable"] = unavailable
+            if openvino_available():
+                report["openvino_stages"] = pool.submit(openvino_stage_worker, profiling, frames, threads,
+                                                        repeat).result()
+    return onnx_times
+
+
+def _cloud_row(model, points: np.ndarray, onnx_times: dict, name: str, real: bool, repeat: int) -> dict:
+    """One cloud's row: PyTorch eager end to end and per stage, NMS, FLOPs, onnxruntime's times; for a real
+    frame also the sparse backbone against spconv."""
+    import torch
+
+    from tadp.core.nms import rotated_nms
+    from tadp.models.info import sparse_pair_flops, stage_costs
+
+    tensor = torch.from_numpy(points)
+    costs = {c.name: c for c in stage_costs(model, tensor)}
+    with torch.no_grad():
+        features, coords = model.voxelize(tensor)
+        indices = torch.cat([torch.zeros_like(coords[:, :1]), coords], dim=1)
+        eager = median_ms(lambda: model.predict(tensor), repeat)
+        boxes, scores, _ = (t.numpy() for t in model.predict(tensor))
+    nms_ms = median_ms(lambda: rotated_nms(boxes, scores, model.config.post.nms_iou,
+                                            model.config.post.max_detections), repeat)
+    row = {"points": len(points), "voxels": int(len(features)), "eager_ms": eager,
+           "onnx_ms": onnx_times["end_to_end_ms"][name], "nms_ms": nms_ms,
+           "onnx_stage_ms": onnx_times["stage_ms"][name],
+           "onnx_profiled_run_ms": onnx_times["profiled_run_ms"][name],
+           "onnx_stage_alone_ms": onnx_times["stage_alone_ms"][name],
+           "onnx_alone_whole_ms": onnx_times["alone_whole_ms"][name],
+           "onnx_unattributed_ms": onnx_times["unattributed_ms"][name],
+           "eager_stage_ms": {stage: c.milliseconds for stage, c in costs.items()},
+           "gflop": {k: c.flops / 1e9 for k, c in costs.items()},
+           "sparse_gemm_onnx_ms": onnx_times["sparse_gemm_ms"][name],
+           "sparse_real_pair_gflop": sparse_pair_flops(model, tensor) / 1e9}
+    row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]
+    if real:
+        row["spconv_backbone_ms"], row["ours_torch_backbone_1thread_ms"] = backbone_vs_spconv(
+            model, features, indices, repeat)
+    return row

@@ -14,7 +14,7 @@ from tadp.core.timing import median_ms
 
 __all__ = ["RUNTIME_COMBINATIONS", "runtime_worker"]
 
-RUNTIME_COMBINATIONS = (("fp32", "onnxruntime", "f32"), ("fp32", "openvino", "f32"), ("fp32", "openvino", "bf16"),
+RUNTIME_COMBINATIONS = (("f32", "onnxruntime", "f32"), ("f32", "openvino", "f32"), ("f32", "openvino", "bf16"),
                         ("int8", "onnxruntime", "f32"), ("int8", "openvino", "f32"), ("int8", "openvino", "bf16"))
 
 

@@ -1,4 +1,4 @@
-"""``tadp bench-train``: training throughput and loss agreement, fp32 against bf16, on the same batches.
+"""``tadp bench-train``: training throughput and loss agreement, f32 against bf16, on the same batches.
 
 Both precisions start from the same initial weights and take the same augmented batches in the same order (each
 batch seeded by its index), so the only difference between the two loss curves is the arithmetic. Agreement is
@@ -48,7 +48,7 @@ def _run(preset: str, data: str | Path, precision: str, steps: int, threads: int
 
 
 def compare_precisions(preset: str, data: str | Path, steps: int = 200, threads: int = 1, seed: int = 0,
-                       gt_sampling: int = 15, window: int = 50, precisions=("fp32", "bf16")) -> dict:
+                       gt_sampling: int = 15, window: int = 50, precisions=("f32", "bf16")) -> dict:
     """Train ``steps`` steps per precision from the same start; throughput and windowed loss means."""
     from tadp.models.training.dataset import KittiDataset
     from tadp.models.training.sensor_augment import ObjectDatabase

@@ -385,9 +385,11 @@ def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls
     """A plain count, not a benchmark metric: how many ``cls`` boxes (any difficulty) a detection overlaps with
     BEV IoU >= ``min_iou`` (each detection matches at most one box, best score first), and how many detections
     match neither such a box nor one of the ``similar`` classes (BEV IoU >= 0.3 with a Van or Truck, or 2D overlap
-    with a DontCare region)."""
+    with a DontCare region). ``cars``: each ``cls`` box, ``{"frame": position in gts, "index": in its frame,
+    "found": bool, "score": of the detection that found it, or None}``."""
     found = total = false_positives = 0
-    for gt, dt in zip(gts, dts):
+    cars: list[dict] = []
+    for position, (gt, dt) in enumerate(zip(gts, dts)):
         targets = [i for i in range(len(gt)) if gt.name[i] == cls]
         others = [i for i in range(len(gt)) if gt.name[i] in similar and gt.name[i] != "DontCare"]
         care = np.array([gt.bbox[i] for i in range(len(gt)) if gt.name[i] == "DontCare"]).reshape(-1, 4)
@@ -396,12 +398,14 @@ def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls
         iou = bev_iou(dt.bev_boxes(), gt.bev_boxes()) if len(dt) and len(gt) else np.zeros((len(dt), len(gt)))
         in_care = _box_overlap_2d(dt.bbox, care, 0).max(axis=1) > 0.5 if len(care) and len(dt) else \
             np.zeros(len(dt), bool)
-        taken = set()
+        taken: dict[int, float] = {}
         for j in detections:
             candidates = [i for i in targets if i not in taken and iou[j, i] >= min_iou]
             if candidates:
-                taken.add(max(candidates, key=lambda i: iou[j, i]))
+                taken[max(candidates, key=lambda i: iou[j, i])] = float(dt.score[j])
             elif not (others and iou[j, others].max() >= 0.3) and not in_care[j]:
                 false_positives += 1
         found += len(taken)
-    return {"class": cls, "found": found, "total": total, "false_positives": false_positives, "min_iou": min_iou}
+        cars += [{"frame": position, "index": i, "found": i in taken, "score": taken.get(i)} for i in targets]
+    return {"class": cls, "found": found, "total": total, "false_positives": false_positives, "min_iou": min_iou,
+            "cars": cars}

@@ -32,19 +32,22 @@ def trace_points(columns: int = 4) -> np.ndarray:
 
 
 def export_file(model, out: str | Path, *, checkpoint: str | Path | None = None, source: dict | None = None,
-                precision: str = "fp32", calibration_frames: int = 32, calibration_method: str = "moving-average",
+                precision: str = "f32", calibration_frames: int = 32, calibration_method: str = "moving-average",
                 int8_scope: str = "sparse") -> list:
     """Write ``model`` to ``out`` and return the reports (:class:`~tadp.export.onnx_export.ExportReport`, then for
     int8 the :class:`~tadp.export.quantize.QuantizeReport`). ``checkpoint``: the weights it holds (recorded in
     the metadata; None: a fixed-seed initialisation, marked NOT TRAINED); ``source``: extra metadata (an
-    OpenPCDet config's name and hash); ``precision``: ``fp32``, or ``int8`` calibrated on
+    OpenPCDet config's name and hash); ``precision``: ``f32``, or ``int8`` calibrated on
     ``calibration_frames`` generated scans."""
     from .onnx_export import export_onnx
 
-    if precision not in ("fp32", "int8"):
-        raise ValueError(f"precision must be fp32 or int8, got {precision!r}")
+    from tadp.core.precision import canonical_precision
+
+    precision = canonical_precision(precision)
+    if precision not in ("f32", "int8"):
+        raise ValueError(f"precision must be f32 or int8, got {precision!r}")
     points = trace_points(model.config.point_features)
-    if precision == "fp32":
+    if precision == "f32":
         return [export_onnx(model, out, points, checkpoint=checkpoint, source=source or {})]
     from .quantize import calibration_clouds, calibration_record, quantize_int8
 

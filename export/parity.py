@@ -74,7 +74,7 @@ TOLERANCES = {
 
 
 def tolerance_for(file_precision: str, precision: str) -> tuple[str, Tolerance]:
-    """The gate's name and :class:`Tolerance` for a file (fp32 / int8) run at ``precision`` (f32 / bf16)."""
+    """The gate's name and :class:`Tolerance` for a file (f32 / int8) run at ``precision`` (f32 / bf16)."""
     name = "int8" if file_precision == "int8" else precision
     return name, TOLERANCES[name]
 

@@ -22,6 +22,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto
 
+from tadp.core.precision import canonical_precision
+
 from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
 __all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "QUANTIZED_OPS", "SCOPES", "calibration_record", "QuantizeReport", "calibration_clouds", "float_kept_nodes",
@@ -146,7 +148,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     averaging = {"CalibMovingAverage": True, "CalibMovingAverageConstant": 0.01} if method == "moving-average" else {}
     source = onnx.load(str(fp32_path))
     props = {p.key: p.value for p in source.metadata_props}
-    if props.get("tadp.precision", "fp32") != "fp32":
+    if canonical_precision(props.get("tadp.precision", "f32")) != "f32":
         raise ExportError(f"{fp32_path} is already {props['tadp.precision']}; quantize the float32 export")
     kept = float_kept_nodes(source, keep_first, keep_last)
     out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+from tadp.core.precision import canonical_precision
+
 from tadp.core.pipeline import PostProcessing
 
 __all__ = ["ModelMetadata"]
@@ -26,7 +28,7 @@ class ModelMetadata:
     config: dict
     raw: dict
     operating_threshold: dict | None = None  # {"value", "chosen_on", ...} when tadp export chose one
-    precision: str = "fp32"  # of the file's arithmetic: fp32, or int8 (QDQ) from tadp export --precision int8
+    precision: str = "f32"  # of the file's arithmetic: f32, or int8 (QDQ) from tadp export --precision int8
     calibration: dict | None = None  # int8 only: the calibration set and method
     point_columns: tuple[str, ...] = ("x", "y", "z", "reflectance")  # what the graph reads per point, in order
     nms_groups: tuple[tuple[int, ...], ...] | None = None  # labels suppressed together (CenterPoint's heads)
@@ -68,7 +70,7 @@ class ModelMetadata:
             raw=dict(props),
             operating_threshold=(json.loads(props["tadp.operating_threshold"])
                                  if "tadp.operating_threshold" in props else None),
-            precision=props.get("tadp.precision", "fp32"),
+            precision=canonical_precision(props.get("tadp.precision", "f32")),
             calibration=json.loads(props["tadp.calibration"]) if "tadp.calibration" in props else None,
             point_columns=tuple(json.loads(props.get("tadp.point_columns", '["x", "y", "z", "reflectance"]'))),
             nms_groups=(tuple(tuple(g) for g in nms["groups"]) if nms.get("groups") is not None else None),

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tadp.core.points import as_points
+from tadp.core.precision import canonical_precision
 
 from .contract import check_contract
 from .metadata import ModelMetadata
@@ -216,7 +217,7 @@ def compile_for_cpu(path: str | Path, threads: int | None = None, precision: str
     except RuntimeError as error:
         reason = (str(error).strip().splitlines()[-1].strip().rstrip(".") if str(error).strip()
                   else type(error).__name__)
-        file_precision = read_metadata_props(Path(path)).get("tadp.precision", "fp32")
+        file_precision = canonical_precision(read_metadata_props(Path(path)).get("tadp.precision", "f32"))
         hint = (" Use precision 'f32': the file's int8 operators run in int8 at either precision."
                 if file_precision == "int8" and precision == "bf16" else "")
         raise OpenVinoCompileError(f"OpenVINO cannot compile {Path(path).name} ({file_precision} file) at "

@@ -67,7 +67,7 @@ class ModelInfo(BaseModel):
     sha256: str
     runtime: str = Field(description="onnxruntime or openvino")
     precision: str = Field(description="the runtime's floating-point arithmetic: f32 or bf16")
-    file_precision: str = Field(description="the file's arithmetic: fp32, or int8 (QDQ)")
+    file_precision: str = Field(description="the file's arithmetic: f32, or int8 (QDQ)")
     operating_threshold: float | None = Field(
         None, description="the score threshold a request that names none gets (chosen on a held-out split)")
     metadata: dict[str, str]

@@ -49,9 +49,9 @@ def test_quick_benchmark(kitti_dir):
     # Every file x runtime x precision that can run here was timed on every frame.
     from tadp.runtime.openvino_backend import openvino_available
 
-    expected = {"fp32 onnxruntime f32", "int8 onnxruntime f32"}
+    expected = {"f32 onnxruntime f32", "int8 onnxruntime f32"}
     if openvino_available():
-        expected |= {f"{f} openvino {p}" for f in ("fp32", "int8") for p in ("f32", "bf16")}
+        expected |= {f"{f} openvino {p}" for f in ("f32", "int8") for p in ("f32", "bf16")}
     # ... or, for an int8 file OpenVINO cannot compile in bf16 on this CPU (AMX), said why, not crashed; on a
     # CPU without bf16 units both bf16 combinations are refused, saying so.
     from tadp.runtime.openvino_backend import openvino_bf16_supported
@@ -62,7 +62,7 @@ def test_quick_benchmark(kitti_dir):
         assert set(unavailable) <= {"int8 openvino bf16"} and all("OpenVINO cannot compile" in why
                                                                     for why in unavailable.values())
     elif openvino_available():
-        assert set(unavailable) == {"fp32 openvino bf16", "int8 openvino bf16"}
+        assert set(unavailable) == {"f32 openvino bf16", "int8 openvino bf16"}
         assert all("has no bf16 units" in why for why in unavailable.values())
     assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
     if openvino_available():  # OpenVINO's node counters, every node attributed to a stage

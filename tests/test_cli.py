@@ -79,7 +79,7 @@ def test_commands_are_registered_by_their_groups_with_the_runtimes_choices():
         commands = argparse.ArgumentParser().add_subparsers()
         group.register(commands)
         groups[group.__name__.rsplit(".", 1)[1]] = sorted(commands.choices)
-    assert groups == {"model": ["accuracy", "export", "info", "parity"], "detect": ["detect", "detect-batch", "eval"],
+    assert groups == {"model": ["accuracy", "card", "export", "info", "parity"], "detect": ["detect", "detect-batch", "eval"],
                       "serve": ["serve"], "train": ["average-weights", "bench-train", "scan-stats", "synth", "train"],
                       "bench": ["bench", "bench-ops", "bench-serve"]}
     parser = cli.build_parser()
@@ -120,3 +120,15 @@ def test_one_box_schema_in_python_cli_batch_and_http(shipped_onnx, kitti_dir, tm
     assert cli["box_schema"] == batch["box_schema"] == http["box_schema"] == BOX_SCHEMA
     assert python == cli["results"][0]["boxes"] == batch["boxes"] == http["boxes"]
     assert {b["label"] for b in python} == {"Car"}
+
+
+def test_one_precision_spelling_and_the_old_one_still_read(capsys):
+    from tadp.cli import build_parser
+
+    for command in (["export"], ["train", "--data", "d"]):
+        args = build_parser().parse_args([*command, "--precision", "fp32"])
+        assert args.precision == "f32" and "precision 'fp32' is now spelled 'f32'" in capsys.readouterr().err
+        assert build_parser().parse_args([*command, "--precision", "f32"]).precision == "f32"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["export", "--precision", "bf16"])  # a runtime's precision, not a file's
+    assert "choose from f32, int8" in capsys.readouterr().err

@@ -172,7 +172,9 @@ def test_recall_summary_counts():
                  car(9.0, 50.0, score=0.6)])
     # the first finds car 1; its twin finds nothing left (false positive); the one on the Van is ignored; the
     # last is far from everything (false positive); car 2 is missed.
-    assert recall_summary(gt, dt) == {"class": "Car", "found": 1, "total": 2, "false_positives": 2, "min_iou": 0.5}
+    assert recall_summary(gt, dt) == {"class": "Car", "found": 1, "total": 2, "false_positives": 2, "min_iou": 0.5,
+                                      "cars": [{"frame": 0, "index": 0, "found": True, "score": 0.9},
+                                               {"frame": 0, "index": 1, "found": False, "score": None}]}
 
 
 # The devkit's difficulty rules, each at its threshold: a ground-truth car on the boundary value and one just past

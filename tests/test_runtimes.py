@@ -153,8 +153,8 @@ def test_openvino_bf16_is_refused_without_bf16_units(shipped_onnx, kitti_dir, mo
     assert "Use precision 'f32'" in message
     assert len(Detector(path, threads=2, runtime="openvino", precision="f32").detect(
         load_frame(kitti_dir, "000008")).scores) > 0
-    names = [c.name for c in combinations({"fp32": path, "int8": path}, openvino=True, bf16=False)]
-    assert names == ["fp32 file, onnxruntime f32", "fp32 file, openvino f32", "int8 file, onnxruntime f32",
+    names = [c.name for c in combinations({"f32": path, "int8": path}, openvino=True, bf16=False)]
+    assert names == ["f32 file, onnxruntime f32", "f32 file, openvino f32", "int8 file, onnxruntime f32",
                      "int8 file, openvino f32"]
 
 
@@ -234,7 +234,7 @@ def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, ship
     # Its metadata otherwise is the float32 file's, and the runtime reads it.
     detector = Detector(path, threads=2)
     assert detector.metadata.precision == "int8" and detector.metadata.calibration["frames"] == 6
-    assert Detector(fp32_path).metadata.precision == "fp32"
+    assert Detector(fp32_path).metadata.precision == "f32"
 
 
 def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):

@@ -291,7 +291,7 @@ def test_openvino_runtime_serves_the_same_contract(shipped_onnx, frame, client):
     with pytest.raises(ValueError, match="needs runtime openvino"):
         Settings(model_path=str(shipped_onnx[0]), runtime="onnxruntime", precision="bf16")
     info = client.get("/v1/model").json()
-    assert info["runtime"] == "onnxruntime" and info["precision"] == "f32" and info["file_precision"] == "fp32"
+    assert info["runtime"] == "onnxruntime" and info["precision"] == "f32" and info["file_precision"] == "f32"
     if not openvino_available():
         pytest.skip("OpenVINO is not installed (pip install 'tadp[openvino]'; CI installs it)")
     reference = still_serving(client, frame)

@@ -277,7 +277,7 @@ def test_tiny_training_loss_falls(tmp_path):
 
 
 @pytest.mark.parametrize("amx, avx512_bf16, expected", [(True, False, "bf16"), (False, True, "bf16"),
-                                                       (False, False, "fp32")])
+                                                       (False, False, "f32")])
 def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_bf16(monkeypatch, amx, avx512_bf16, expected):
     """Emulated bf16 is ~5x slower than fp32 (12.2 against 2.4 s per step on an AVX2 CPU), so ``auto``, the
     default, picks bf16 only with AMX or AVX-512 BF16; the config then holds what runs, which the log records."""
@@ -289,7 +289,8 @@ def test_auto_precision_is_bf16_only_where_the_cpu_multiplies_bf16(monkeypatch, 
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     assert resolve_precision("auto") == expected
     assert TrainConfig().precision == expected and asdict(TrainConfig())["precision"] == expected
-    assert TrainConfig(precision="fp32").precision == "fp32" and TrainConfig(precision="bf16").precision == "bf16"
+    assert TrainConfig(precision="f32").precision == "f32" and TrainConfig(precision="bf16").precision == "bf16"
+    assert TrainConfig(precision="fp32").precision == "f32"  # the old spelling is still read
     with pytest.raises(ValueError, match="precision must be 'auto' or one of"):
         TrainConfig(precision="fp16")
 
@@ -342,7 +343,7 @@ def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):
     from tadp.models.training.train import TrainConfig, train
 
     write_dataset(tmp_path / "data", 8, seed=3, progress=False)
-    base = dict(epochs=2, batch_size=2, threads=1, precision="fp32", gt_sampling_target=4)
+    base = dict(epochs=2, batch_size=2, threads=1, precision="f32", gt_sampling_target=4)
     straight = train("tiny", tmp_path / "data", tmp_path / "straight", TrainConfig(max_steps=3, **base),
                      progress=False, log=lambda *_: None)
     train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=1, **base), progress=False,

@@ -54,7 +54,7 @@ def fine_tuned_pair(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("average")
     write_dataset(root / "data", 2, seed=5, progress=False)
-    config = dict(epochs=4, batch_size=1, threads=1, precision="fp32", gt_sampling_target=0)
+    config = dict(epochs=4, batch_size=1, threads=1, precision="f32", gt_sampling_target=0)
     first = train("tiny", root / "data", root / "first", TrainConfig(max_steps=1, **config), progress=False,
                   log=lambda *_: None)
     shutil.copytree(root / "first", root / "second")

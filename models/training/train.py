@@ -26,24 +26,27 @@ from .targets import assign_targets, direction_targets
 __all__ = ["TrainConfig", "PRECISIONS", "compute_losses", "train", "save_checkpoint", "load_training_state",
            "training_step", "training_sample", "dense_channels_last", "native_bf16", "resolve_precision"]
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("f32", "bf16")
 
 
 def native_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX-512 BF16).
 
     Without either, oneDNN emulates bf16 and autocast is a slowdown, not a speed-up: on an AVX2 AMD EPYC a
-    ``tadp_lite_kitti_car`` step took 12.2 s in bf16 against 2.4 s in fp32 (2 threads, ``tadp bench-train``)."""
+    ``tadp_lite_kitti_car`` step took 12.2 s in bf16 against 2.4 s in f32 (2 threads, ``tadp bench-train``)."""
     cpu = getattr(torch, "cpu", None)
     checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
     return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
 
 
 def resolve_precision(precision: str) -> str:
-    """``"auto"`` -> ``"bf16"`` where the CPU has native bf16 (:func:`native_bf16`), else ``"fp32"``; a named
-    precision is returned as it is, after a check."""
+    """``"auto"`` -> ``"bf16"`` where the CPU has native bf16 (:func:`native_bf16`), else ``"f32"``; a named
+    precision is returned as it is, after a check (``"fp32"``, the old spelling, is ``"f32"``)."""
+    from tadp.core.precision import canonical_precision
+
+    precision = canonical_precision(precision)
     if precision == "auto":
-        return "bf16" if native_bf16() else "fp32"
+        return "bf16" if native_bf16() else "f32"
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be 'auto' or one of {PRECISIONS}, got {precision!r}")
     return precision
@@ -69,7 +72,7 @@ class TrainConfig:
     giou: bool = True
     # bf16: the forward under bfloat16 autocast (AMX), the dense 2-D part channels-last; master weights, the
     # head's final maps, the losses and the optimizer stay float32. "auto" (the default) is resolved when the
-    # config is made, to bf16 on CPUs with native bf16 and fp32 elsewhere, so the log records what ran.
+    # config is made, to bf16 on CPUs with native bf16 and f32 elsewhere, so the log records what ran.
     precision: str = "auto"
     # Ground-truth sampling: paste objects from other training frames until a frame holds this many (0: off).
     gt_sampling_target: int = 15
@@ -192,16 +195,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     out = Path(out)
-    dataset = KittiDataset(data)
-    val = None
-    if val_data is not None:
-        val = KittiDataset(val_data)
-        if config.val_frames:
-            val = KittiDataset(val_data, val.frames[:config.val_frames])
-    elif config.val_frames:
-        frames = dataset.frames
-        dataset = KittiDataset(data, frames[:-config.val_frames])
-        val = KittiDataset(data, frames[-config.val_frames:])
+    dataset, val = _datasets(data, val_data, config)
     model = build_model(preset, seed=config.seed).train()
     if config.precision == "bf16":
         dense_channels_last(model)
@@ -211,48 +205,17 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         f"{config.threads} thread(s)")
     if database is not None:
         log(f"object database: {len(database)} objects from {len(dataset)} frames")
-    state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
-             "data_source": _data_source(data), "train_frames": len(dataset), "config": asdict(config),
-             "history": []}
     last = out / "last.safetensors"
-    if resume and last.exists():
-        state = load_training_state(last, model, optimizer)
-        # Each resumed part records its own recipe and data, so a log that spans a data change says so.
-        state.setdefault("configs", []).append({"from_step": state["step"], "data": str(data),
-                                                "data_source": _data_source(data), **asdict(config)})
-        model.train()
-        log(f"resumed from {last} at epoch {state['epoch']}, step {state['step']}")
+    state = _starting_state(preset, data, len(dataset), config, last if resume else None, model, optimizer, log)
     run_started = time.time()
     seconds_before = state["seconds"]
     iterator_factory = _progress if progress else (lambda it, **_: it)
     stop = config.max_steps is not None and state["step"] >= config.max_steps
     while state["epoch"] < config.epochs and not stop:
-        epoch = state["epoch"]
-        lr = config.lr * config.lr_decay ** (epoch // config.lr_decay_every)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
-        batches = [order[i:i + config.batch_size] for i in range(0, len(order), config.batch_size)]
-        done = state.get("epoch_batches", 0)  # batches of this epoch done before a mid-epoch stop
-        bar = iterator_factory(list(enumerate(batches))[done:], desc=f"epoch {epoch + 1}/{config.epochs}")
-        for index, batch in bar:
-            rng = np.random.default_rng([config.seed, epoch, index])
-            samples = [training_sample(dataset[int(i)], database, config, rng) for i in batch]
-            losses = training_step(model, optimizer, samples, config)
-            state["step"] += 1
-            state["epoch_batches"] = index + 1
-            if hasattr(bar, "set_postfix"):
-                bar.set_postfix({k: f"{float(v.detach()):.3f}" for k, v in losses.items() if k != "positives"},
-                                refresh=False)
-            if state["step"] % 25 == 0:
-                state["history"].append({"step": state["step"], "epoch": epoch, "lr": lr,
-                                         "seconds": round(seconds_before + time.time() - run_started, 1),
-                                         **{k: float(v.detach()) if torch.is_tensor(v) else float(v)
-                                            for k, v in losses.items()}})
-            out_of_time = config.max_minutes is not None and time.time() - run_started > config.max_minutes * 60
-            if out_of_time or (config.max_steps is not None and state["step"] >= config.max_steps):
-                stop = True
-                break
+        limit = None if config.max_minutes is None else config.max_minutes * 60
+        stop = _train_epoch(model, optimizer, dataset, database, config, state, iterator_factory,
+                            lambda: seconds_before + time.time() - run_started,
+                            lambda: limit is not None and time.time() - run_started > limit)
         if not stop:
             state["epoch"] += 1
             state["epoch_batches"] = 0
@@ -265,6 +228,69 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
         save_checkpoint(last, model, optimizer, state)
     log(f"finished at epoch {state['epoch']}, step {state['step']}, {state['seconds'] / 60:.1f} min -> {last}")
     return last
+
+
+def _datasets(data: str | Path, val_data: str | Path | None, config: TrainConfig):
+    """``(training set, validation set or None)`` as :func:`train` describes them."""
+    dataset = KittiDataset(data)
+    val = None
+    if val_data is not None:
+        val = KittiDataset(val_data)
+        if config.val_frames:
+            val = KittiDataset(val_data, val.frames[:config.val_frames])
+    elif config.val_frames:
+        frames = dataset.frames
+        dataset = KittiDataset(data, frames[:-config.val_frames])
+        val = KittiDataset(data, frames[-config.val_frames:])
+    return dataset, val
+
+
+def _starting_state(preset: str, data: str | Path, train_frames: int, config: TrainConfig, resume_from: Path | None,
+                    model, optimizer, log) -> dict:
+    """A new run's record, or the one of ``resume_from`` (weights and optimizer loaded) with this part's recipe
+    appended."""
+    state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
+             "data_source": _data_source(data), "train_frames": train_frames, "config": asdict(config),
+             "history": []}
+    if resume_from is not None and resume_from.exists():
+        state = load_training_state(resume_from, model, optimizer)
+        # Each resumed part records its own recipe and data, so a log that spans a data change says so.
+        state.setdefault("configs", []).append({"from_step": state["step"], "data": str(data),
+                                                "data_source": _data_source(data), **asdict(config)})
+        model.train()
+        log(f"resumed from {resume_from} at epoch {state['epoch']}, step {state['step']}")
+    return state
+
+
+def _train_epoch(model, optimizer, dataset, database, config: TrainConfig, state: dict, iterator_factory,
+                 elapsed, out_of_time) -> bool:
+    """The rest of ``state``'s epoch, batch by batch (from where a mid-epoch stop left it); returns whether the
+    run must stop (``config.max_steps`` reached or ``out_of_time()``)."""
+    epoch = state["epoch"]
+    lr = config.lr * config.lr_decay ** (epoch // config.lr_decay_every)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    order = np.random.default_rng([config.seed, epoch]).permutation(len(dataset))
+    batches = [order[i:i + config.batch_size] for i in range(0, len(order), config.batch_size)]
+    done = state.get("epoch_batches", 0)  # batches of this epoch done before a mid-epoch stop
+    bar = iterator_factory(list(enumerate(batches))[done:], desc=f"epoch {epoch + 1}/{config.epochs}")
+    for index, batch in bar:
+        rng = np.random.default_rng([config.seed, epoch, index])
+        samples = [training_sample(dataset[int(i)], database, config, rng) for i in batch]
+        losses = training_step(model, optimizer, samples, config)
+        state["step"] += 1
+        state["epoch_batches"] = index + 1
+        if hasattr(bar, "set_postfix"):
+            bar.set_postfix({k: f"{float(v.detach()):.3f}" for k, v in losses.items() if k != "positives"},
+                            refresh=False)
+        if state["step"] % 25 == 0:
+            state["history"].append({"step": state["step"], "epoch": epoch, "lr": lr,
+                                     "seconds": round(elapsed(), 1),
+                                     **{k: float(v.detach()) if torch.is_tensor(v) else float(v)
+                                        for k, v in losses.items()}})
+        if out_of_time() or (config.max_steps is not None and state["step"] >= config.max_steps):
+            return True
+    return False
 
 
 def _data_source(data: str | Path) -> str | None:

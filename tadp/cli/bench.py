@@ -34,8 +34,13 @@ def _bench(args: argparse.Namespace) -> int:
         sections.append(f"### `{preset}`\n\n" + to_markdown(report))
         print(sections[-1], flush=True)
     text = "\n\n".join(sections)
+    page = None
+    if args.page:
+        from tadp.bench.pages import PERFORMANCE_COMMAND, page_stamp, performance_page
+
+        page = performance_page(reports, page_stamp(PERFORMANCE_COMMAND, reports[0]["machine"]))
     write_reports((args.json, json.dumps(reports if len(reports) > 1 else reports[0], indent=2)),
-                  (args.markdown, text + "\n"))
+                  (args.markdown, text + "\n"), (args.page, page))
     return 0
 
 
@@ -90,6 +95,8 @@ def register(commands) -> None:
     bench.add_argument("--requests", type=int, default=10, help="requests per client in the service load test")
     bench.add_argument("--json", default=None)
     bench.add_argument("--markdown", default=None)
+    bench.add_argument("--page", default=None, metavar="docs/performance.md",
+                       help="also write the docs page: the tables under a stamp naming the commit and the machine")
     bench.set_defaults(run=_bench)
 
     bench_ops = commands.add_parser(

@@ -87,3 +87,18 @@ def write_reports(*reports: tuple[str | None, str]) -> None:
         if path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
             Path(path).write_text(text)
+
+
+def precision_option(*allowed: str):
+    """An argparse ``type`` for ``--precision``: one of ``allowed``, in the one spelling (``f32``, not the old
+    ``fp32``, which is still read and says so)."""
+    from tadp.core.precision import canonical_precision
+
+    def parse(value: str) -> str:
+        value = canonical_precision(value, warn=True)
+        if value not in allowed:
+            raise argparse.ArgumentTypeError(f"choose from {', '.join(allowed)}")
+        return value
+
+    parse.__name__ = "precision"
+    return parse

@@ -272,6 +272,7 @@ def _eval(args: argparse.Namespace) -> int:
     summary = recall_summary([read(labels, f) for f in frames], [read(Path(args.pred), f) for f in frames],
                              classes[0])
     results["recall_summary"] = summary
+    results["frames"] = frames  # what recall_summary's cars[].frame counts
     print(f"{summary['class']}: {summary['found']} of {summary['total']} labelled boxes found at BEV IoU >= "
           f"{summary['min_iou']}; {summary['false_positives']} false positives")
     write_reports((args.json, json.dumps(results, indent=2)))

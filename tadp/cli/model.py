@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from .common import (DEFAULT_ONNX, DEFAULT_PRESET, OPENPCDET_HELP, add_runtime_options, default_checkpoint,
+                     precision_option,
                      default_frame, kitti_frames, model_from_args, write_reports)
 
 __all__ = ["register"]
@@ -26,17 +27,17 @@ def _export(args: argparse.Namespace) -> int:
         from tadp.models.openpcdet import openpcdet_source
 
         source = openpcdet_source(config_path)
-    suffix = ".onnx" if args.precision == "fp32" else ".int8.onnx"
+    suffix = ".onnx" if args.precision == "f32" else ".int8.onnx"
     out = args.out or f"artifacts/{name}{suffix}"
     reports = export_file(model, out, checkpoint=checkpoint, source=source, precision=args.precision,
                           calibration_frames=args.calibration_frames, calibration_method=args.calibration_method,
                           int8_scope=args.int8_scope)
     for report in reports:
         print(report.summary())
-    if args.precision == "fp32":
+    if args.precision == "f32":
         print(f"weights: {reports[0].metadata['tadp.weights']}")
     _operating_threshold(out, args.choose_threshold_on,
-                         checkpoint if args.record_in_checkpoint and args.precision == "fp32" else None)
+                         checkpoint if args.record_in_checkpoint and args.precision == "f32" else None)
     return 0
 
 
@@ -130,12 +131,33 @@ def _accuracy(args: argparse.Namespace) -> int:
 
     from tadp.bench.accuracy import compare_runtimes, to_markdown
 
-    files = {"fp32": args.onnx} | ({"int8": args.int8} if args.int8 else {})
+    files = {"f32": args.onnx} | ({"int8": args.int8} if args.int8 else {})
     kitti = args.kitti or os.environ.get("TADP_KITTI_DIR") or None
     report = compare_runtimes(files, args.val, kitti, val_frames=args.val_frames, threads=args.threads)
     markdown = to_markdown(report)
     print(markdown)
     write_reports((args.json, json.dumps(report, indent=1)), (args.markdown, markdown + "\n"))
+    return 0
+
+
+def _card(args: argparse.Namespace) -> int:
+    from tadp.bench.pages import CARD_COMMAND, model_card, page_stamp
+
+    import os
+    from pathlib import Path
+
+    runs = Path(args.runs)
+    kitti = Path(os.environ["TADP_KITTI_DIR"]) if os.environ.get("TADP_KITTI_DIR") else None
+    missing = [name for name in ("val-eval.json", "kitti-eval.json", "accuracy.json") if not (runs / name).is_file()]
+    if missing:
+        raise SystemExit(f"tadp card: {runs} lacks {', '.join(missing)}: run `make card`")
+    if kitti is None:
+        raise SystemExit("tadp card: needs the real KITTI frames (set TADP_KITTI_DIR)")
+    checkpoint = default_checkpoint(args.preset)
+    text = model_card(runs, kitti, Path(args.onnx), Path(checkpoint) if checkpoint else None,
+                      page_stamp(CARD_COMMAND))
+    write_reports((args.out, text))
+    print(f"tadp card: wrote {args.out}")
     return 0
 
 
@@ -148,7 +170,7 @@ def register(commands) -> None:
                              "if present; 'none' for the fixed-seed initialisation)")
     export.add_argument("--out", default=None,
                         help="default: artifacts/<preset or config name>.onnx (.int8.onnx for int8)")
-    export.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+    export.add_argument("--precision", type=precision_option("f32", "int8"), default="f32", metavar="{f32,int8}",
                         help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
                              "generated scans; the integer plumbing stays exact")
     export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
@@ -200,3 +222,13 @@ def register(commands) -> None:
     accuracy.add_argument("--json", default=None)
     accuracy.add_argument("--markdown", default=None)
     accuracy.set_defaults(run=_accuracy)
+
+    card = commands.add_parser(
+        "card", help="write the model card (docs/model-card.md) from make card's outputs, stamped with the commit "
+                     "and the machine")
+    card.add_argument("--runs", default="runs/card", help="make card's outputs: val-eval.json, kitti-eval.json, "
+                                                          "accuracy.json")
+    card.add_argument("--onnx", default=DEFAULT_ONNX)
+    card.add_argument("--preset", default=DEFAULT_PRESET, help="whose checkpoint's training record to cite")
+    card.add_argument("--out", default="docs/model-card.md")
+    card.set_defaults(run=_card)

@@ -1,11 +1,11 @@
 """Training commands: ``synth`` (synthetic KITTI-format scenes), ``train``, ``average-weights``, ``scan-stats``
-(scans compared) and ``bench-train`` (fp32 against bf16 on the same batches)."""
+(scans compared) and ``bench-train`` (f32 against bf16 on the same batches)."""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import DEFAULT_PRESET, probability, write_reports
+from .common import DEFAULT_PRESET, precision_option, probability, write_reports
 
 __all__ = ["register"]
 
@@ -97,9 +97,10 @@ def register(commands) -> None:
     train.add_argument("--val", default=None, help="validation folder (KITTI format): AP after every epoch")
     train.add_argument("--val-frames", type=int, default=0,
                        help="with --val: its first N frames (0: all); without: hold out the last N of --data")
-    train.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+    train.add_argument("--precision", type=precision_option("auto", "f32", "bf16"), default="auto",
+                       metavar="{auto,f32,bf16}",
                        help="bf16: forward under bfloat16 autocast (AMX), float32 weights, losses and optimizer; "
-                            "auto: bf16 where the CPU has native bf16 (AMX or AVX-512 BF16), else fp32")
+                            "auto: bf16 where the CPU has native bf16 (AMX or AVX-512 BF16), else f32")
     train.add_argument("--gt-sampling", type=int, default=15,
                        help="paste objects from other training frames up to this many per frame (0: off)")
     train.add_argument("--object-dropout", type=probability, default=0.0,
@@ -129,7 +130,7 @@ def register(commands) -> None:
 
 
     bench_train = commands.add_parser(
-        "bench-train", help="training throughput and loss curves, fp32 against bf16, on the same batches")
+        "bench-train", help="training throughput and loss curves, f32 against bf16, on the same batches")
     bench_train.add_argument("--preset", default=DEFAULT_PRESET)
     bench_train.add_argument("--data", required=True, help="training folder (KITTI format; synthetic)")
     bench_train.add_argument("--steps", type=int, default=200, help="optimizer steps per precision")

@@ -1,0 +1,206 @@
+"""The docs pages that commands write, never hands: ``docs/performance.md`` (``make bench``) and
+``docs/model-card.md`` (``make card``). Each opens with a stamp line naming the command, the commit and the
+machine; :func:`read_stamp` reads it back, and ``tests/test_pages.py`` holds the committed pages to the stamp
+and to the sections their generator writes, so a page and its generator cannot drift apart."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import re
+import statistics
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["page_stamp", "stamp_line", "read_stamp", "headings", "performance_page", "model_card",
+           "PERFORMANCE_COMMAND", "CARD_COMMAND", "POINT_BANDS"]
+
+PERFORMANCE_COMMAND = "make bench"
+CARD_COMMAND = "make card"
+_STAMP = re.compile(r"^Written by `(?P<command>[^`]+)` at commit `(?P<commit>[0-9a-f]{7,40})(?P<dirty>\+changes)?` "
+                    r"on (?P<machine>.+), (?P<date>\d{4}-\d{2}-\d{2} \d{2}:\d{2} UTC)\. Do not edit: run the command "
+                    r"again\.$", re.MULTILINE)
+# Points-in-box bands of the real-frame recall (the issue's bands), high to low.
+POINT_BANDS = ((">= 200", 200, None), ("50-200", 50, 200), ("10-50", 10, 50), ("< 10", 0, 10))
+
+
+def page_stamp(command: str, machine: dict | None = None) -> dict:
+    """``{"command", "commit", "dirty", "machine", "date"}`` for a page written now from this checkout."""
+    from tadp.bench.run import machine_description
+
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, timeout=30).stdout
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    machine = machine or machine_description()
+    isa = ", ".join(machine.get("isa", [])) or "none of AVX2, FMA, AVX-512, AMX"
+    # The pages themselves are what the command rewrites; other uncommitted changes mark the stamp.
+    changed = [line for line in git("status", "--porcelain", "--untracked-files=no").splitlines()
+               if not line.endswith(("docs/performance.md", "docs/model-card.md"))]
+    return {"command": command, "commit": git("rev-parse", "--short=12", "HEAD").strip() or "0000000",
+            "dirty": bool(changed), "machine": f"{machine['cpu']} ({machine['cores']} cores; {isa})",
+            "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
+
+
+def stamp_line(stamp: dict) -> str:
+    return (f"Written by `{stamp['command']}` at commit `{stamp['commit']}{'+changes' if stamp['dirty'] else ''}` "
+            f"on {stamp['machine']}, {stamp['date']}. Do not edit: run the command again.")
+
+
+def read_stamp(text: str) -> dict | None:
+    """The stamp of a written page, or None where it has none."""
+    match = _STAMP.search(text)
+    if match is None:
+        return None
+    fields = match.groupdict()
+    fields["dirty"] = bool(fields["dirty"])
+    return fields
+
+
+def headings(text: str) -> list[str]:
+    """The page's ``#``-headings in order, with the figures taken out of them (what a generator always writes)."""
+    return [re.sub(r"`[^`]*`", "`*`", line.strip()) for line in text.splitlines() if line.startswith("#")]
+
+
+def performance_page(reports: list[dict], stamp: dict) -> str:
+    """``docs/performance.md`` from ``tadp bench``'s reports (one per preset)."""
+    from tadp.bench.report import to_markdown
+
+    first = reports[0]
+    lines = ["# Performance", "", stamp_line(stamp), "",
+             "What each figure is: medians of repeated runs on the real KITTI frames and on the largest frame cut "
+             "to growing radii; onnxruntime against PyTorch eager and spconv, per stage; the executed GFLOP per "
+             "stage against the fp32 GEMM peak measured on this machine in the same run. On another CPU the "
+             f"figures differ: run `{PERFORMANCE_COMMAND}` there.", "",
+             "## Machine", "",
+             f"- CPU: {first['machine']['cpu']}, {first['machine']['cores']} cores; instruction sets: "
+             f"{', '.join(first['machine'].get('isa', [])) or 'none of those listed'}",
+             f"- fp32 GEMM peak: {first['gemm_peak_gflops']:.0f} GFLOP/s",
+             f"- threads: {first['threads']}; medians of {first['repeat']} runs", ""]
+    for report in reports:
+        lines += [f"## `{report['preset']}`", "", to_markdown(report), ""]
+    return "\n".join(lines)
+
+
+def _ap_rows(evaluation: dict, cls: str = "Car") -> list[str]:
+    strict, loose = evaluation[cls]["strict"], evaluation[cls]["loose"]
+    cell = lambda values: " / ".join("n/a" if np.isnan(v) else f"{v:.1f}" for v in values)  # noqa: E731
+    return ["| metric | Easy / Moderate / Hard |", "|---|---|",
+            f"| 3D AP40 @0.7 | {cell(strict['3d']['AP40'])} |",
+            f"| BEV AP40 @0.7 | {cell(strict['bev']['AP40'])} |",
+            f"| 2D bbox AP40 @0.7 | {cell(strict['bbox']['AP40'])} |",
+            f"| 3D AP40 @0.5 | {cell(loose['3d']['AP40'])} |",
+            f"| 3D AP11 @0.7 | {cell(strict['3d']['AP11'])} |"]
+
+
+def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
+    """Points of ``points [N, >= 3]`` inside the LiDAR box ``(x, y, z, l, w, h, yaw)``."""
+    d = points[:, :3] - box[:3]
+    c, s = np.cos(box[6]), np.sin(box[6])
+    u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    inside = (np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
+    return int(np.count_nonzero(inside))
+
+
+def real_frame_cars(evaluation: dict, kitti_dir: Path) -> list[dict]:
+    """Each labelled car of the evaluated real frames: frame, range, points in its box, KITTI difficulty, found,
+    score (from ``tadp eval``'s ``recall_summary`` and ``frames``)."""
+    from tadp.core.kitti import Calibration, camera_to_lidar_boxes, difficulty, read_labels, read_points
+
+    cars = []
+    for car in evaluation["recall_summary"]["cars"]:
+        frame = evaluation["frames"][car["frame"]]
+        obj = read_labels(kitti_dir / "label_2" / f"{frame}.txt")[car["index"]]
+        box = camera_to_lidar_boxes(obj.camera_box, Calibration.from_file(kitti_dir / "calib" / f"{frame}.txt"))[0]
+        cars.append({"frame": frame, "range_m": float(np.hypot(box[0], box[1])),
+                     "points": _points_in_box(read_points(kitti_dir / "velodyne" / f"{frame}.bin"), box),
+                     "difficulty": difficulty(obj), "truncated": obj.truncated, "found": car["found"],
+                     "score": car["score"]})
+    return cars
+
+
+def _recall_rows(cars: list[dict]) -> list[str]:
+    rows = ["| cars | found at BEV IoU 0.5 |", "|---|---|"]
+    for level, name in enumerate(("Easy", "Moderate", "Hard")):
+        group = [c for c in cars if c["difficulty"] == level]
+        rows.append(f"| KITTI {name} | {sum(c['found'] for c in group)} of {len(group)} |")
+    group = [c for c in cars if c["difficulty"] < 0]
+    rows.append(f"| not rated by KITTI | {sum(c['found'] for c in group)} of {len(group)} |")
+    for name, low, high in POINT_BANDS:
+        group = [c for c in cars if c["points"] >= low and (high is None or c["points"] < high)]
+        rows.append(f"| {name} points in the box | {sum(c['found'] for c in group)} of {len(group)} |")
+    return rows
+
+
+def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | None, stamp: dict) -> str:
+    """``docs/model-card.md`` from ``make card``'s outputs in ``runs`` (``val-eval.json``, ``kitti-eval.json``,
+    ``accuracy.json``), the real frames, the exported file and the checkpoint's training record."""
+    from tadp.bench.accuracy import to_markdown as accuracy_markdown
+    from tadp.runtime.metadata import ModelMetadata
+    from tadp.runtime.openvino_backend import read_metadata_props
+
+    val = json.loads((runs / "val-eval.json").read_text())
+    real = json.loads((runs / "kitti-eval.json").read_text())
+    accuracy = json.loads((runs / "accuracy.json").read_text())
+    metadata = ModelMetadata.from_props(read_metadata_props(onnx_path))
+    threshold = metadata.operating_threshold or {}
+    cars = real_frame_cars(real, kitti_dir)
+    summary = real["recall_summary"]
+    frames = len(real["frames"])
+    found_scores = [c["score"] for c in cars if c["found"]]
+    record = {}
+    if checkpoint is not None and checkpoint.with_suffix(".training.json").is_file():
+        record = json.loads(checkpoint.with_suffix(".training.json").read_text())
+    val_recall = val["recall_summary"]
+    lines = [f"# Model card: `{metadata.preset}`", "", stamp_line(stamp), "",
+             "## Summary", "",
+             f"Trained on synthetic scenes only. On the {frames} real KITTI test frames it finds "
+             f"{summary['found']} of {summary['total']} labelled cars at BEV IoU >= 0.5, with "
+             f"{summary['false_positives'] / max(frames, 1):.1f} false positives per frame; the cars it finds score "
+             f"{statistics.median(found_scores) if found_scores else float('nan'):.2f} at the median. On its "
+             f"held-out synthetic split, 3D AP40 @0.7 moderate is {val['Car']['strict']['3d']['AP40'][1]:.1f}. "
+             "`make export` and `make serve` use it by default.", "",
+             "## The model", "",
+             "| | |", "|---|---|",
+             f"| preset | `{metadata.preset}` |",
+             f"| file | `{onnx_path.name}`: NMS IoU {metadata.nms_iou:g}, classes "
+             f"{', '.join(metadata.class_names)} |",
+             f"| operating threshold | {metadata.score_threshold:g}, recorded in the file"
+             + (f"; chosen on `{threshold['chosen_on']}`" if threshold.get("chosen_on") else "") + " |"]
+    if record:
+        lines.append(f"| training | {record.get('step', '?')} steps, {record.get('epoch', '?')} epochs, "
+                     f"{record.get('seconds', 0) / 3600:.1f} hours, on `{record.get('data', '?')}` "
+                     f"({record.get('train_frames', '?')} synthetic frames); the record beside the checkpoint "
+                     f"(`{checkpoint.with_suffix('.training.json').name}`) has every part's settings |")
+    lines += ["", "## What each choice was made on", "",
+              "- The weights, the checkpoint and the operating threshold were chosen on synthetic validation "
+              "frames (`tadp export --choose-threshold-on`), never on the real frames below.",
+              "- The real frames (`../shared/data/kitti`) are the test set: read by this card and by the tests, "
+              "measured once per written card.", "",
+              "## Held-out synthetic split", "",
+              f"`{accuracy['val_dir']}`: {len(val['frames'])} frames, {val_recall['total']} "
+              f"labelled cars; {val_recall['found']} found at BEV IoU >= 0.5, {val_recall['false_positives']} false "
+              "positives.", "", *_ap_rows(val), "",
+              "## Real KITTI frames (the test set)", "",
+              f"{frames} frames, {summary['total']} labelled cars: {summary['found']} found at BEV IoU >= 0.5, "
+              f"{summary['false_positives']} false positives ({summary['false_positives'] / max(frames, 1):.2f} per "
+              "frame).", "", *_ap_rows(real), "", *_recall_rows(cars), "",
+              "| frame | range m | points in box | KITTI difficulty | truncated | found | score |",
+              "|---|---|---|---|---|---|---|"]
+    for c in sorted(cars, key=lambda c: (c["frame"], c["range_m"])):
+        level = ("Easy", "Moderate", "Hard")[c["difficulty"]] if c["difficulty"] >= 0 else "-"
+        score = "-" if c["score"] is None else f"{c['score']:.2f}"
+        lines.append(f"| {c['frame']} | {c['range_m']:.1f} | {c['points']} | {level} | {c['truncated']:.2f} | "
+                     f"{'yes' if c['found'] else 'no'} | {score} |")
+    lines += ["", "## Runtimes and precisions", "", accuracy_markdown(accuracy), "",
+              "## Reproduce", "",
+              f"`{CARD_COMMAND}` exports the file if needed, generates the synthetic split, runs `tadp detect` and "
+              "`tadp eval` on both sets and `tadp accuracy` over every runtime x precision, then writes this page "
+              "(`tadp card`). `make train` continues the committed run from its optimizer state.", ""]
+    return "\n".join(lines)
