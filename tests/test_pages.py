@@ -49,19 +49,22 @@ def test_stamp_round_trip():
     assert read_stamp("Written by hand.") is None
 
 
-def _report(preset: str) -> dict:
-    """A benchmark report with every section :func:`tadp.bench.report.to_markdown` writes."""
+def _report(preset: str, service: bool = True) -> dict:
+    """A benchmark report with every section :func:`tadp.bench.report.to_markdown` writes (the service's only
+    where it was measured: ``tadp bench`` serves the first preset's file alone)."""
     stage = dict.fromkeys(STAGES, 1.0)
     cloud = {"points": 100, "voxels": 50, "onnx_ms": 10.0, "eager_ms": 20.0, "speedup_onnx_vs_eager": 2.0,
              "nms_ms": 0.5, "spconv_backbone_ms": 5.0, "ours_torch_backbone_1thread_ms": 6.0,
              "onnx_stage_ms": stage, "onnx_stage_alone_ms": stage, "eager_stage_ms": stage,
              "gflop": dict.fromkeys(STAGES, 0.1), "sparse_gemm_onnx_ms": 0.5, "sparse_real_pair_gflop": 0.05}
-    service = {str(c): {"p50_ms": 10.0, "p95_ms": 11.0, "p99_ms": 12.0, "requests_per_s": 5.0} for c in (1, 2, 4)}
-    return {"preset": preset, "threads": 2, "repeat": 3, "command": "tadp bench", "gemm_peak_gflops": 100.0,
-            "machine": {"cpu": "AMD EPYC", "cores": 2, "isa": ["avx2"]}, "clouds": {"KITTI 000008": cloud},
-            "runtimes": {"f32 onnxruntime f32": {"KITTI 000008": 10.0}},
-            "openvino_stages": {"f32": {"stage_ms": {"KITTI 000008": stage}}},
-            "service": dict(service, peak_rss_mb=300.0, mixed_rss_mb=[290.0], mixed_requests_per_round=8)}
+    clients = {str(c): {"p50_ms": 10.0, "p95_ms": 11.0, "p99_ms": 12.0, "requests_per_s": 5.0} for c in (1, 2, 4)}
+    report = {"preset": preset, "threads": 2, "repeat": 3, "command": "tadp bench", "gemm_peak_gflops": 100.0,
+              "machine": {"cpu": "AMD EPYC", "cores": 2, "isa": ["avx2"]}, "clouds": {"KITTI 000008": cloud},
+              "runtimes": {"f32 onnxruntime f32": {"KITTI 000008": 10.0}},
+              "openvino_stages": {"f32": {"stage_ms": {"KITTI 000008": stage}}}}
+    if service:
+        report["service"] = dict(clients, peak_rss_mb=300.0, mixed_rss_mb=[290.0], mixed_requests_per_round=8)
+    return report
 
 
 def test_performance_page_is_the_generators_output():
@@ -69,7 +72,7 @@ def test_performance_page_is_the_generators_output():
     _check_stamp(text, PERFORMANCE_COMMAND)
     presets = [h for h in headings(text) if h.startswith("## `")]
     assert presets, "the page names no preset"
-    expected = performance_page([_report(f"p{k}") for k in range(len(presets))], STAMP)
+    expected = performance_page([_report(f"p{k}", service=k == 0) for k in range(len(presets))], STAMP)
     assert _structure(text) == _structure(expected)
 
 
