@@ -25,7 +25,7 @@ from tadp.core.cloud_formats.pointcloud2 import PointCloud2Layout, decode_pointc
 from tadp.core.pipeline import BOX_SCHEMA
 
 from .bags import BagError, BagWriter, bag_kind, is_bag, read_cloud_messages
-from .batch import BatchOptions, BatchSummary, _write_atomically
+from .batch import BatchOptions, BatchSummary, write_atomically
 
 __all__ = ["detect_bag", "output_bag_path"]
 
@@ -84,7 +84,7 @@ def detect_bag(bag: str | Path, out_dir: str | Path, options: BatchOptions, topi
                           "num_points_dropped": result.num_points_dropped + info["invalid_points"],
                           "intensity_field": info["intensity_field"],
                           "intensity_multiplier": info["intensity_multiplier"], "boxes": boxes}
-                _write_atomically(record_path, json.dumps(record, indent=1))
+                write_atomically(record_path, json.dumps(record, indent=1))
                 counts["done"] += 1
             if on_frame is not None:
                 on_frame(item.index, item.log_time_ns, points, boxes)
@@ -96,7 +96,7 @@ def detect_bag(bag: str | Path, out_dir: str | Path, options: BatchOptions, topi
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - start
-    _write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
+    write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
     written = write_output_bag(out, kind, storage)
     summary = BatchSummary(files=counts["messages"], done=counts["done"], skipped=counts["skipped"],
                            failed=len(errors), engine="local", workers=1, threads_per_worker=options.threads,
@@ -105,7 +105,7 @@ def detect_bag(bag: str | Path, out_dir: str | Path, options: BatchOptions, topi
                            errors=errors)
     report = summary.as_dict() | {"bag": str(bag), "topic": topic, "output_bag": str(output_bag_path(out, kind)),
                                   "output_messages": written}
-    _write_atomically(out / "summary.json", json.dumps(report, indent=1))
+    write_atomically(out / "summary.json", json.dumps(report, indent=1))
     return summary
 
 

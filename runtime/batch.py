@@ -26,7 +26,8 @@ from typing import Any, Callable, Protocol
 from tadp.core.cloud_formats import read_cloud, suffixes
 from tadp.core.pipeline import BOX_SCHEMA
 
-__all__ = ["BatchOptions", "BatchSummary", "BatchWorker", "LocalRunner", "Runner", "cloud_files", "detect_batch"]
+__all__ = ["BatchOptions", "BatchSummary", "BatchWorker", "LocalRunner", "Runner", "cloud_files", "detect_batch",
+           "write_atomically"]
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,8 @@ def cloud_files(input_dir: str | Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in known)
 
 
-def _write_atomically(path: Path, text: str) -> None:
+def write_atomically(path: Path, text: str) -> None:
+    """``text`` into ``path`` through a temporary file and a rename: a reader never sees half a file."""
     partial = path.with_name(path.name + ".partial")
     partial.write_text(text)
     os.replace(partial, path)
@@ -111,12 +113,12 @@ class BatchWorker:
                 calib = Path(options.calib_dir) / f"{source.stem}.txt"
                 if not calib.is_file():
                     raise FileNotFoundError(f"no calibration file {calib} for KITTI labels")
-                _write_atomically(out / "label_2" / f"{source.stem}.txt",
+                write_atomically(out / "label_2" / f"{source.stem}.txt",
                                   result.kitti_labels(Calibration.from_file(calib)))
             record = {"box_schema": BOX_SCHEMA, "file": str(source), "model": str(options.model_path),
                       "num_points": result.num_points,
                       "num_points_dropped": result.num_points_dropped, "boxes": [b.as_dict() for b in result.boxes]}
-            _write_atomically(out / "json" / f"{source.stem}.json", json.dumps(record, indent=1))
+            write_atomically(out / "json" / f"{source.stem}.json", json.dumps(record, indent=1))
             return {"file": str(source), "ok": True, "boxes": len(result.array),
                     "seconds": time.perf_counter() - start}
         except Exception as error:  # a bad cloud is recorded and the batch goes on
@@ -210,11 +212,11 @@ def detect_batch(input_dir: str | Path, out_dir: str | Path, options: BatchOptio
         bar.close()
     seconds = time.perf_counter() - start
     errors.sort(key=lambda e: e["file"])
-    _write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
+    write_atomically(out / "errors.jsonl", "".join(json.dumps(e) + "\n" for e in errors))
     summary = BatchSummary(files=len(files), done=counts["done"], skipped=len(done_before), failed=len(errors),
                            engine=runner.engine, workers=runner.workers, threads_per_worker=options.threads,
                            seconds=round(seconds, 3),
                            frames_per_second=round(counts["done"] / seconds, 3) if counts["done"] else 0.0,
                            errors=errors)
-    _write_atomically(out / "summary.json", json.dumps(summary.as_dict(), indent=1))
+    write_atomically(out / "summary.json", json.dumps(summary.as_dict(), indent=1))
     return summary
