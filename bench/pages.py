@@ -101,11 +101,9 @@ def _ap_rows(evaluation: dict, cls: str = "Car") -> list[str]:
 
 def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
     """Points of ``points [N, >= 3]`` inside the LiDAR box ``(x, y, z, l, w, h, yaw)``."""
-    d = points[:, :3] - box[:3]
-    c, s = np.cos(box[6]), np.sin(box[6])
-    u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
-    inside = (np.abs(u) <= box[3] / 2) & (np.abs(v) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
-    return int(np.count_nonzero(inside))
+    from tadp.models.training.sensor_augment import points_in_boxes
+
+    return int(np.count_nonzero(points_in_boxes(points, np.asarray(box, dtype=np.float64)[None])))
 
 
 def real_frame_cars(evaluation: dict, kitti_dir: Path) -> list[dict]:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import bev_corners
+
 __all__ = ["draw_bev", "point_colours", "picture_ranges", "CLASS_COLOURS", "GROUND_TRUTH_COLOUR", "to_pixel"]
 
 # RGB by class index (Car first); the last for classes past the table.
@@ -51,11 +53,9 @@ def to_pixel(x: float, y: float, x_range, y_range, pixels_per_metre: float) -> t
     return (y_range[1] - y) * pixels_per_metre, (x_range[1] - x) * pixels_per_metre
 
 
-def _corners(box) -> list[tuple[float, float]]:
-    c, s = math.cos(box["yaw"]), math.sin(box["yaw"])
-    return [(box["x"] + dx * c - dy * s, box["y"] + dx * s + dy * c)
-            for dx, dy in ((box["l"] / 2, box["w"] / 2), (-box["l"] / 2, box["w"] / 2),
-                           (-box["l"] / 2, -box["w"] / 2), (box["l"] / 2, -box["w"] / 2))]
+def _corners(box: dict) -> list[tuple[float, float]]:
+    values = np.array([box["x"], box["y"], box["z"], box["l"], box["w"], box["h"], box["yaw"]], dtype=np.float64)
+    return [tuple(corner) for corner in bev_corners(values)]
 
 
 def _as_dict(box) -> dict:
