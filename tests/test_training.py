@@ -354,3 +354,48 @@ def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):
     assert a.keys() == b.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def test_real_scans_replace_backgrounds_and_lend_their_objects(tmp_path):
+    """With real scans: ``real_share`` of the samples are those scans (their own labels kept), every sample gets
+    the bank's objects, the weights start from ``init`` (recorded by hash), and a resumed run still equals a
+    straight one."""
+    import hashlib
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    from tadp.models import build_model
+    from tadp.models.training.object_bank import PasteConfig
+    from tadp.models.training.train import RealScans, TrainConfig, train, training_sample
+
+    write_dataset(tmp_path / "data", 4, seed=3, progress=False)
+    write_dataset(tmp_path / "real", 3, seed=900, progress=False)  # stands in for real labelled scans
+    init = tmp_path / "init.safetensors"
+    save_file({k: v.contiguous() for k, v in build_model("tiny", seed=7).state_dict().items()}, str(init))
+    bank = PasteConfig(cars=2, negatives=0)
+    base = dict(epochs=2, batch_size=2, threads=1, precision="f32", gt_sampling_target=4,
+                real_data=str(tmp_path / "real"), real_frames=("000000", "000001"), real_share=0.5, bank=bank, init=str(init))
+    config = TrainConfig(**base)
+    real = RealScans.from_config(config)
+    assert real.frames.frames == ["000000", "000001"] and {o.frame for o in real.bank.objects} <= {"000000", "000001"}
+    dataset = KittiDataset(tmp_path / "data")
+    always = TrainConfig(**{**base, "real_share": 1.0})
+    drawn = [training_sample(dataset[0], None, always, np.random.default_rng(i), real).frame for i in range(6)]
+    assert set(drawn) <= {"000000", "000001"}
+    never = TrainConfig(**{**base, "real_share": 0.0})
+    pasted = training_sample(dataset[0], None, never, np.random.default_rng(0), real)
+    assert pasted.frame == dataset[0].frame and len(pasted.gt_boxes) > len(dataset[0].gt_boxes)
+
+    straight = train("tiny", tmp_path / "data", tmp_path / "straight", TrainConfig(max_steps=3, **base),
+                     progress=False, log=lambda *_: None)
+    train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=1, **base), progress=False,
+          log=lambda *_: None)
+    split = train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=3, **base), resume=True,
+                  progress=False, log=lambda *_: None)
+    a, b = load_file(str(straight)), load_file(str(split))
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    state = json.loads(straight.with_suffix(".json").read_text())
+    assert state["init_sha256"] == hashlib.sha256(init.read_bytes()).hexdigest()
+    assert state["config"]["real_share"] == 0.5 and state["config"]["bank"]["cars"] == 2

@@ -19,12 +19,13 @@ from ..heads import HeadMaps
 from .dataset import KittiDataset, Sample, augment
 from .giou import giou_loss
 from .losses import LossWeights, focal_loss, iou_loss, sine_difference, smooth_l1
+from .object_bank import ObjectBank, PasteConfig
 from .sensor_augment import ObjectDatabase, SensorNoise, object_dropout, sensor_noise
 from .synth import ELEVATIONS
 from .targets import assign_targets, direction_targets
 
 __all__ = ["TrainConfig", "PRECISIONS", "compute_losses", "train", "save_checkpoint", "load_training_state",
-           "training_step", "training_sample", "dense_channels_last", "native_bf16", "resolve_precision"]
+           "training_step", "training_sample", "RealScans", "dense_channels_last", "native_bf16", "resolve_precision"]
 
 PRECISIONS = ("f32", "bf16")
 
@@ -77,6 +78,15 @@ class TrainConfig:
     # Ground-truth sampling: paste objects from other training frames until a frame holds this many (0: off).
     gt_sampling_target: int = 15
     noise: SensorNoise = field(default_factory=SensorNoise)
+    # Real scans (a KITTI-format folder, its frames ``real_frames`` or all): the objects of those frames pasted
+    # into every training frame as ``bank`` says (``object_bank``), and, with chance ``real_share`` per sample,
+    # one of those frames as the background in place of the synthetic one (its own cars kept as labels).
+    real_data: str | None = None
+    real_frames: tuple[str, ...] | None = None
+    real_share: float = 0.0
+    bank: PasteConfig = field(default_factory=lambda: PasteConfig(cars=0, negatives=0))
+    # Weights to start from (a .safetensors checkpoint); the optimizer and the schedule start afresh.
+    init: str | None = None
 
     def __post_init__(self):
         self.precision = resolve_precision(self.precision)
@@ -197,10 +207,18 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
     out = Path(out)
     dataset, val = _datasets(data, val_data, config)
     model = build_model(preset, seed=config.seed).train()
+    if config.init is not None:
+        from ..build import load_checkpoint
+
+        load_checkpoint(model, config.init)
     if config.precision == "bf16":
         dense_channels_last(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     database = (ObjectDatabase.from_dataset(dataset, progress=progress) if config.gt_sampling_target else None)
+    real = RealScans.from_config(config)
+    if real is not None:
+        log(f"real scans: {len(real.frames)} frames of {config.real_data} ({', '.join(real.frames.frames)}), "
+            f"share {config.real_share}; object bank {real.bank.summary()['objects']}")
     log(f"precision {config.precision} (this CPU {'has' if native_bf16() else 'has no'} native bf16), "
         f"{config.threads} thread(s)")
     if database is not None:
@@ -213,7 +231,7 @@ def train(preset: str, data: str | Path, out: str | Path, config: TrainConfig, r
     stop = config.max_steps is not None and state["step"] >= config.max_steps
     while state["epoch"] < config.epochs and not stop:
         limit = None if config.max_minutes is None else config.max_minutes * 60
-        stop = _train_epoch(model, optimizer, dataset, database, config, state, iterator_factory,
+        stop = _train_epoch(model, optimizer, dataset, database, real, config, state, iterator_factory,
                             lambda: seconds_before + time.time() - run_started,
                             lambda: limit is not None and time.time() - run_started > limit)
         if not stop:
@@ -252,6 +270,10 @@ def _starting_state(preset: str, data: str | Path, train_frames: int, config: Tr
     state = {"epoch": 0, "step": 0, "seconds": 0.0, "preset": preset, "data": str(data),
              "data_source": _data_source(data), "train_frames": train_frames, "config": asdict(config),
              "history": []}
+    if config.init is not None:
+        import hashlib
+
+        state["init_sha256"] = hashlib.sha256(Path(config.init).read_bytes()).hexdigest()
     if resume_from is not None and resume_from.exists():
         state = load_training_state(resume_from, model, optimizer)
         # Each resumed part records its own recipe and data, so a log that spans a data change says so.
@@ -262,8 +284,8 @@ def _starting_state(preset: str, data: str | Path, train_frames: int, config: Tr
     return state
 
 
-def _train_epoch(model, optimizer, dataset, database, config: TrainConfig, state: dict, iterator_factory,
-                 elapsed, out_of_time) -> bool:
+def _train_epoch(model, optimizer, dataset, database, real: "RealScans | None", config: TrainConfig, state: dict,
+                 iterator_factory, elapsed, out_of_time) -> bool:
     """The rest of ``state``'s epoch, batch by batch (from where a mid-epoch stop left it); returns whether the
     run must stop (``config.max_steps`` reached or ``out_of_time()``)."""
     epoch = state["epoch"]
@@ -276,7 +298,7 @@ def _train_epoch(model, optimizer, dataset, database, config: TrainConfig, state
     bar = iterator_factory(list(enumerate(batches))[done:], desc=f"epoch {epoch + 1}/{config.epochs}")
     for index, batch in bar:
         rng = np.random.default_rng([config.seed, epoch, index])
-        samples = [training_sample(dataset[int(i)], database, config, rng) for i in batch]
+        samples = [training_sample(dataset[int(i)], database, config, rng, real) for i in batch]
         losses = training_step(model, optimizer, samples, config)
         state["step"] += 1
         state["epoch_batches"] = index + 1
@@ -300,11 +322,33 @@ def _data_source(data: str | Path) -> str | None:
     return marker.read_text().splitlines()[0].strip() if marker.exists() else None
 
 
+class RealScans:
+    """The real frames of :class:`TrainConfig` (``real_data``, ``real_frames``) and the bank of their objects."""
+
+    def __init__(self, frames: KittiDataset, bank: ObjectBank):
+        self.frames = frames
+        self.bank = bank
+
+    @classmethod
+    def from_config(cls, config: TrainConfig) -> "RealScans | None":
+        if config.real_data is None:
+            return None
+        frames = list(config.real_frames) if config.real_frames else None
+        return cls(KittiDataset(config.real_data, frames), ObjectBank.from_kitti(config.real_data, frames))
+
+
 def training_sample(sample: Sample, database: ObjectDatabase | None, config: TrainConfig,
-                     rng: np.random.Generator) -> Sample:
-    """Ground-truth sampling, object dropout (when on), sensor noise (beam dropout against the generator's
-    HDL-64E elevations), then the global flip / rotation / scaling."""
-    if database is not None:
+                     rng: np.random.Generator, real: RealScans | None = None) -> Sample:
+    """With real scans: one of them in place of ``sample`` (chance ``config.real_share``), then the bank's
+    objects pasted. Then ground-truth sampling (synthetic backgrounds only), object dropout (when on), sensor
+    noise (beam dropout against the generator's HDL-64E elevations), and the global flip / rotation / scaling."""
+    real_background = False
+    if real is not None:  # off, the random stream is the one earlier runs drew
+        if config.real_share > 0 and rng.random() < config.real_share:
+            sample = real.frames[int(rng.integers(len(real.frames)))]
+            real_background = True
+        sample = real.bank.paste(sample, rng, config.bank)
+    if database is not None and not real_background:
         sample = database.paste(sample, rng, config.gt_sampling_target)
     if config.noise.object_dropout > 0:  # off, the random stream is the one earlier runs drew
         sample = object_dropout(sample, rng, config.noise)

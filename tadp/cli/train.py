@@ -24,6 +24,7 @@ def _synth(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from tadp.models.training.object_bank import PasteConfig
     from tadp.models.training.sensor_augment import SensorNoise
     from tadp.models.training.train import TrainConfig, train
 
@@ -31,7 +32,12 @@ def _train(args: argparse.Namespace) -> int:
                          lr_decay_every=args.lr_decay_every, seed=args.seed, threads=args.threads,
                          max_minutes=args.max_minutes, val_frames=args.val_frames, precision=args.precision,
                          gt_sampling_target=args.gt_sampling, max_steps=args.max_steps,
-                         noise=replace(SensorNoise(), object_dropout=args.object_dropout))
+                         noise=replace(SensorNoise(), object_dropout=args.object_dropout),
+                         real_data=args.real, real_frames=tuple(args.real_frames.split(",")) if args.real_frames
+                         else None, real_share=args.real_share, init=args.init,
+                         bank=replace(PasteConfig(), cars=args.bank_cars, negatives=args.bank_negatives))
+    if args.real is None and (args.real_share or args.real_frames):
+        raise SystemExit(f"tadp {args.command}: --real-share and --real-frames need --real DIR")
     train(args.preset, args.data, args.out, config, resume=args.resume, val_data=args.val)
     return 0
 
@@ -106,6 +112,18 @@ def register(commands) -> None:
     train.add_argument("--object-dropout", type=probability, default=0.0,
                        help="chance per labelled object that its points are thinned by up to half and one of its "
                             "six face pyramids emptied (SE-SSD's shape-aware dropout; 0: off)")
+    train.add_argument("--real", default=None, metavar="DIR",
+                       help="real labelled KITTI-format scans: their objects pasted into training frames (an object "
+                            "bank) and, with --real-share, the scans themselves as backgrounds")
+    train.add_argument("--real-frames", default=None, metavar="ID,ID",
+                       help="the frames of --real to use (default: all), e.g. to hold one out")
+    train.add_argument("--real-share", type=probability, default=0.0,
+                       help="chance per sample that a real scan of --real replaces the synthetic frame")
+    train.add_argument("--bank-cars", type=int, default=3, help="real cars pasted per frame from --real's bank")
+    train.add_argument("--bank-negatives", type=int, default=2,
+                       help="real objects of other classes (pedestrians, cyclists) pasted unlabelled per frame")
+    train.add_argument("--init", default=None, metavar="CHECKPOINT",
+                       help="start from these weights (.safetensors); optimizer and schedule start afresh")
     train.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
     train.set_defaults(run=_train)
 
