@@ -386,9 +386,12 @@ def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls
     BEV IoU >= ``min_iou`` (each detection matches at most one box, best score first), and how many detections
     match neither such a box nor one of the ``similar`` classes (BEV IoU >= 0.3 with a Van or Truck, or 2D overlap
     with a DontCare region). ``cars``: each ``cls`` box, ``{"frame": position in gts, "index": in its frame,
-    "found": bool, "score": of the detection that found it, or None}``."""
+    "found": bool, "score": of the detection that found it, or None}``. ``detections``: each ``cls`` detection,
+    ``{"frame", "score", "outcome"}``, outcome ``"car"`` (it found one), ``"similar"`` (neither counted nor
+    false) or ``"false"``."""
     found = total = false_positives = 0
     cars: list[dict] = []
+    outcomes: list[dict] = []
     for position, (gt, dt) in enumerate(zip(gts, dts)):
         targets = [i for i in range(len(gt)) if gt.name[i] == cls]
         others = [i for i in range(len(gt)) if gt.name[i] in similar and gt.name[i] != "DontCare"]
@@ -403,9 +406,14 @@ def recall_summary(gts: list[FrameAnnotations], dts: list[FrameAnnotations], cls
             candidates = [i for i in targets if i not in taken and iou[j, i] >= min_iou]
             if candidates:
                 taken[max(candidates, key=lambda i: iou[j, i])] = float(dt.score[j])
+                outcome = "car"
             elif not (others and iou[j, others].max() >= 0.3) and not in_care[j]:
                 false_positives += 1
+                outcome = "false"
+            else:
+                outcome = "similar"
+            outcomes.append({"frame": position, "score": float(dt.score[j]), "outcome": outcome})
         found += len(taken)
         cars += [{"frame": position, "index": i, "found": i in taken, "score": taken.get(i)} for i in targets]
     return {"class": cls, "found": found, "total": total, "false_positives": false_positives, "min_iou": min_iou,
-            "cars": cars}
+            "cars": cars, "detections": outcomes}

@@ -174,7 +174,11 @@ def test_recall_summary_counts():
     # last is far from everything (false positive); car 2 is missed.
     assert recall_summary(gt, dt) == {"class": "Car", "found": 1, "total": 2, "false_positives": 2, "min_iou": 0.5,
                                       "cars": [{"frame": 0, "index": 0, "found": True, "score": 0.9},
-                                               {"frame": 0, "index": 1, "found": False, "score": None}]}
+                                               {"frame": 0, "index": 1, "found": False, "score": None}],
+                                      "detections": [{"frame": 0, "score": 0.9, "outcome": "car"},
+                                                     {"frame": 0, "score": 0.8, "outcome": "false"},
+                                                     {"frame": 0, "score": 0.7, "outcome": "similar"},
+                                                     {"frame": 0, "score": 0.6, "outcome": "false"}]}
 
 
 # The devkit's difficulty rules, each at its threshold: a ground-truth car on the boundary value and one just past

@@ -1,4 +1,4 @@
-"""The model's commands: ``export``, ``parity``, ``info`` and ``accuracy``."""
+"""The model's commands: ``export``, ``calibrate``, ``parity``, ``info``, ``accuracy`` and ``card``."""
 
 from __future__ import annotations
 
@@ -55,6 +55,44 @@ def _operating_threshold(path: str, split: str | None, checkpoint=None) -> None:
     print(f"operating threshold {record['value']} (chosen on {record['frames']} frames of {split}: "
           f"{best['found']} of {best['total']} cars found, {best['false_positives']} false positives, "
           f"F1 {best['f1']:.3f})")
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from tadp.export.calibration import RealFold, calibrate
+    from tadp.export.threshold import record_in_checkpoint, write_operating_threshold
+
+    folds = []
+    for spec in args.fold:
+        onnx, sep, frames = spec.partition("=")
+        if not sep or not frames:
+            raise SystemExit(f"tadp calibrate: --fold wants FILE.onnx=FRAME,FRAME (the frames of --real that "
+                             f"file's model was trained without), got {spec!r}")
+        folds.append(RealFold(Path(onnx), Path(args.real), tuple(frames.split(","))))
+    for path in [Path(args.onnx)] + [f.onnx for f in folds]:
+        if not path.is_file():
+            raise SystemExit(f"tadp calibrate: no file {path}")
+    try:
+        record = calibrate(args.onnx, args.synthetic, folds, synthetic_frames=args.synthetic_frames,
+                           threads=args.threads)
+    except (ValueError, FileNotFoundError) as error:
+        raise SystemExit(f"tadp calibrate: {error}") from None
+    write_operating_threshold(args.onnx, record)
+    if args.record_in_checkpoint:
+        record_in_checkpoint(args.record_in_checkpoint, record)
+        print(f"recorded in {args.record_in_checkpoint}: later exports of it carry the threshold")
+    write_reports((args.json, json.dumps(record, indent=1)))
+    synth, real = record["at_value"]["synthetic"], record["at_value"]["real_out_of_fold"]
+    print(f"operating threshold {record['value']}: synthetic {synth['found']}/{synth['total']} cars, "
+          f"{synth['false_positives']} false positives; real out of fold {real['found']}/{real['total']} cars, "
+          f"{real['false_positives']} false positives over {real['frames']} frames")
+    for estimate in record["cross_validation"]:
+        print(f"  held out {','.join(estimate['held_out'])}: threshold {estimate['threshold']} chosen without them "
+              f"finds {estimate['found']}/{estimate['total']} cars there, {estimate['false_positives']} false "
+              f"positives")
+    return 0
 
 
 def _parity(args: argparse.Namespace) -> int:
@@ -185,6 +223,21 @@ def register(commands) -> None:
     export.add_argument("--calibration-method", choices=("moving-average", "minmax"), default="moving-average",
                         help="int8: activation ranges by moving-average or plain min / max over the frames")
     export.set_defaults(run=_export)
+
+    calibration = commands.add_parser(
+        "calibrate", help="choose the operating threshold by cross-validation over real frames scored out of fold "
+                          "and a synthetic split; record it and the reliability curve in the file")
+    calibration.add_argument("--onnx", default=DEFAULT_ONNX, help="the file to calibrate (its metadata is updated)")
+    calibration.add_argument("--synthetic", required=True, help="held-out synthetic split (KITTI format)")
+    calibration.add_argument("--synthetic-frames", type=int, default=None, help="its first N frames (default: all)")
+    calibration.add_argument("--real", required=True, help="real labelled frames (KITTI format; never the test set)")
+    calibration.add_argument("--fold", action="append", required=True, metavar="FILE.onnx=FRAME,FRAME",
+                             help="a file whose model was trained without these frames of --real (repeat per fold)")
+    calibration.add_argument("--record-in-checkpoint", default=None, metavar="CHECKPOINT",
+                             help="also record the threshold in this .safetensors checkpoint")
+    calibration.add_argument("--threads", type=int, default=2)
+    calibration.add_argument("--json", default=None, help="write the record here")
+    calibration.set_defaults(run=_calibrate)
 
     parity = commands.add_parser("parity", help="prove the ONNX file computes what the PyTorch model computes")
     parity.add_argument("--onnx", default=DEFAULT_ONNX)
