@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 TADP_KITTI_DIR ?= $(if $(wildcard ../shared/data/kitti/velodyne),$(abspath ../shared/data/kitti))
 export TADP_KITTI_DIR
 
-.PHONY: setup test export parity serve bench train card
+.PHONY: setup test export parity serve bench train card adapt synthetic-data adapt-frames
 
 PRESET ?= tadp_lite_kitti_car
 ONNX := artifacts/$(PRESET).onnx
@@ -48,23 +48,60 @@ bench: $(STAMP)
 	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
 	  --json artifacts/bench.json --markdown artifacts/bench.md --page docs/performance.md
 
-# The shipped checkpoint's recipe (see the model card in README.md): data, then the run (bf16 where the CPU has
-# it). It resumes from runs/$(PRESET)/last.safetensors (weights, optimizer moments, position in the epoch), so it
-# can be run in parts.
+# The real labelled adaptation frames beside the checkout (never the test frames, never copied into it).
+TADP_ADAPT_DIR ?= $(if $(wildcard ../shared/data/kitti_adapt/velodyne),$(abspath ../shared/data/kitti_adapt))
+export TADP_ADAPT_DIR
+
+# The shipped checkpoint's recipe (docs/training.md): the synthetic base model (checkpoints/$(PRESET).synthetic.*)
+# fine-tuned with the adaptation frames as backgrounds and as an object bank, for TRAIN_STEPS steps; the last step
+# ships (nothing is picked). It resumes from runs/$(PRESET)/last.safetensors (weights, optimizer moments, position
+# in the epoch), so it can be run in parts; a fresh checkout goes on from the committed checkpoint.
 TRAIN_MINUTES ?= 600
+TRAIN_STEPS ?= 500
 # auto: bf16 where the CPU has native bf16 (AMX, AVX-512 BF16), else f32 (emulated bf16 is ~5x slower).
 TRAIN_PRECISION ?= auto
-train: $(STAMP)
+BASE_CHECKPOINT := checkpoints/$(PRESET).synthetic.safetensors
+FINE_TUNE = --preset $(PRESET) --data runs/synth/train --epochs 100 --max-steps $(TRAIN_STEPS) --threads 1 \
+  --precision $(TRAIN_PRECISION) --lr 0.0002 --seed 1 --gt-sampling 15 --object-dropout 0.5 \
+  --real $(TADP_ADAPT_DIR) --real-share 0.3 --bank-cars 3 --bank-negatives 2 --init $(BASE_CHECKPOINT) \
+  --max-minutes $(TRAIN_MINUTES)
+# The two folds of the adaptation frames: each fold model trains on one half and scores the other.
+FOLD_A_TRAIN := 000134,000217
+FOLD_A_HELD := 000142,000076
+FOLD_B_TRAIN := 000142,000076
+FOLD_B_HELD := 000134,000217
+
+synthetic-data: $(STAMP)
 	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000 --keep-current
-	$(BIN)/tadp synth --out runs/synth/train --frames 3200 --seed 0 --keep-current
-	# A fresh checkout goes on from the committed checkpoint (weights, Adam moments, step and epoch position).
+	$(BIN)/tadp synth --out runs/synth/train --frames 800 --seed 0 --keep-current
+
+adapt-frames:
+	@test -n "$(TADP_ADAPT_DIR)" || (echo "needs the adaptation frames: set TADP_ADAPT_DIR" >&2 && exit 1)
+
+train: synthetic-data adapt-frames
 	test -f runs/$(PRESET)/last.safetensors || ! test -f checkpoints/$(PRESET).optim.safetensors || \
 	  (mkdir -p runs/$(PRESET) && cp checkpoints/$(PRESET).safetensors runs/$(PRESET)/last.safetensors && \
 	   cp checkpoints/$(PRESET).optim.safetensors runs/$(PRESET)/last.optim.safetensors && \
 	   cp checkpoints/$(PRESET).training.json runs/$(PRESET)/last.json)
-	$(BIN)/tadp train --preset $(PRESET) --data runs/synth/train --val runs/synth/val --val-frames 100 \
-	  --out runs/$(PRESET) --epochs 16 --lr-decay-every 4 --batch-size 4 --threads 1 --seed 0 \
-	  --precision $(TRAIN_PRECISION) --gt-sampling 15 --object-dropout 0.5 --max-minutes $(TRAIN_MINUTES) --resume
+	$(BIN)/tadp train --out runs/$(PRESET) $(FINE_TUNE) --resume
+	# The last step ships: weights, optimizer moments and record become the committed checkpoint (calibrate it
+	# again with `make adapt`).
+	cp runs/$(PRESET)/last.safetensors checkpoints/$(PRESET).safetensors
+	cp runs/$(PRESET)/last.optim.safetensors checkpoints/$(PRESET).optim.safetensors
+	cp runs/$(PRESET)/last.json checkpoints/$(PRESET).training.json
+
+# The score map and the operating threshold: two fold models (the recipe above, each without half the adaptation
+# frames) score the frames they never saw; `tadp calibrate` fits both on those and the synthetic split and records
+# them in the shipped checkpoint and file.
+adapt: synthetic-data adapt-frames
+	$(BIN)/tadp train --out runs/adapt/fold-a $(FINE_TUNE) --real-frames $(FOLD_A_TRAIN) --resume
+	$(BIN)/tadp train --out runs/adapt/fold-b $(FINE_TUNE) --real-frames $(FOLD_B_TRAIN) --resume
+	$(BIN)/tadp export --preset $(PRESET) --checkpoint runs/adapt/fold-a/last.safetensors --out runs/adapt/fold-a.onnx
+	$(BIN)/tadp export --preset $(PRESET) --checkpoint runs/adapt/fold-b/last.safetensors --out runs/adapt/fold-b.onnx
+	$(BIN)/tadp export --preset $(PRESET) --out $(ONNX)
+	$(BIN)/tadp calibrate --onnx $(ONNX) --synthetic runs/synth/val --real $(TADP_ADAPT_DIR) \
+	  --fold runs/adapt/fold-a.onnx=$(FOLD_A_HELD) --fold runs/adapt/fold-b.onnx=$(FOLD_B_HELD) \
+	  --record-in-checkpoint checkpoints/$(PRESET).safetensors --json runs/adapt/calibration.json
 
 # The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
 card: $(ONNX)

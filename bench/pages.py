@@ -156,12 +156,18 @@ def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | 
     if checkpoint is not None and checkpoint.with_suffix(".training.json").is_file():
         record = json.loads(checkpoint.with_suffix(".training.json").read_text())
     val_recall = val["recall_summary"]
+    real_data = _real_data(record)
+    trained_on = (f"Trained on synthetic scenes, then fine-tuned with the real labelled frames of `{real_data}` "
+                  "(as backgrounds, and as an object bank pasted into every frame)" if real_data
+                  else "Trained on synthetic scenes only")
     lines = [f"# Model card: `{metadata.preset}`", "", stamp_line(stamp), "",
              "## Summary", "",
-             f"Trained on synthetic scenes only. On the {frames} real KITTI test frames it finds "
+             f"{trained_on}. On the {frames} real KITTI test frames it finds "
              f"{summary['found']} of {summary['total']} labelled cars at BEV IoU >= 0.5, with "
              f"{summary['false_positives'] / max(frames, 1):.1f} false positives per frame; the cars it finds score "
-             f"{statistics.median(found_scores) if found_scores else float('nan'):.2f} at the median. On its "
+             f"{statistics.median(found_scores) if found_scores else float('nan'):.2f} at the median"
+             + (" (calibrated scores: a score reads as the share of detections at that score that are cars)"
+                if metadata.score_calibration else "") + ". On its "
              f"held-out synthetic split, 3D AP40 @0.7 moderate is {val['Car']['strict']['3d']['AP40'][1]:.1f}. "
              "`make export` and `make serve` use it by default.", "",
              "## The model", "",
@@ -169,18 +175,21 @@ def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | 
              f"| preset | `{metadata.preset}` |",
              f"| file | `{onnx_path.name}`: NMS IoU {metadata.nms_iou:g}, classes "
              f"{', '.join(metadata.class_names)} |",
-             f"| operating threshold | {metadata.score_threshold:g}, recorded in the file"
-             + (f"; chosen on `{threshold['chosen_on']}`" if threshold.get("chosen_on") else "") + " |"]
+             f"| operating threshold | {threshold.get('value', metadata.score_threshold):g}"
+             + (" (calibrated scale)" if metadata.score_calibration else "") + ", recorded in the file |"]
+    if metadata.score_calibration:
+        lines.append(f"| score map | `{metadata.score_calibration['formula']}`, slope "
+                     f"{metadata.score_calibration['slope']:.3f}, offset {metadata.score_calibration['offset']:.3f}, "
+                     "recorded in the file; applied by the runtime |")
     if record:
-        lines.append(f"| training | {record.get('step', '?')} steps, {record.get('epoch', '?')} epochs, "
-                     f"{record.get('seconds', 0) / 3600:.1f} hours, on `{record.get('data', '?')}` "
-                     f"({record.get('train_frames', '?')} synthetic frames); the record beside the checkpoint "
-                     f"(`{checkpoint.with_suffix('.training.json').name}`) has every part's settings |")
-    lines += ["", "## What each choice was made on", "",
-              "- The weights, the checkpoint and the operating threshold were chosen on synthetic validation "
-              "frames (`tadp export --choose-threshold-on`), never on the real frames below.",
-              "- The real frames (`../shared/data/kitti`) are the test set: read by this card and by the tests, "
-              "measured once per written card.", "",
+        lines.append(f"| training | {record.get('step', '?')} steps, {record.get('seconds', 0) / 3600:.1f} hours "
+                     f"in this part, on `{record.get('data', '?')}` ({record.get('train_frames', '?')} synthetic "
+                     "frames)" + (f" and the real frames of `{real_data}`" if real_data else "")
+                     + (f", from weights {record['init_sha256'][:12]}" if record.get("init_sha256") else "")
+                     + f"; the record beside the checkpoint (`{checkpoint.with_suffix('.training.json').name}`) "
+                       "has every part's settings |")
+    lines += ["", "## What each choice was made on", "", *_choices(threshold, metadata, real_data), "",
+              *_calibration_section(threshold),
               "## Held-out synthetic split", "",
               f"`{accuracy['val_dir']}`: {len(val['frames'])} frames, {val_recall['total']} "
               f"labelled cars; {val_recall['found']} found at BEV IoU >= 0.5, {val_recall['false_positives']} false "
@@ -200,5 +209,59 @@ def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | 
               "## Reproduce", "",
               f"`{CARD_COMMAND}` exports the file if needed, generates the synthetic split, runs `tadp detect` and "
               "`tadp eval` on both sets and `tadp accuracy` over every runtime x precision, then writes this page "
-              "(`tadp card`). `make train` continues the committed run from its optimizer state.", ""]
+              "(`tadp card`). `make train` continues the committed run from its optimizer state; `make adapt` "
+              "trains the fold models and calibrates the file (`tadp calibrate`).", ""]
     return "\n".join(lines)
+
+
+def _real_data(record: dict) -> str | None:
+    """The real folder the last part of the training read (``tadp train --real``), if any."""
+    parts = record.get("configs") or [record.get("config") or {}]
+    return parts[-1].get("real_data") if parts else None
+
+
+def _choices(threshold: dict, metadata, real_data: str | None) -> list[str]:
+    lines = []
+    if real_data:
+        lines.append(f"- The weights: the last step of a recipe fixed before any result was read (no checkpoint "
+                     f"was picked); the real frames of `{real_data}` were trained on, never the test frames.")
+    else:
+        lines.append("- The weights and the checkpoint were chosen on synthetic validation frames, never on the "
+                     "real frames below.")
+    if threshold.get("chosen_on"):
+        what = "score map and operating threshold" if metadata.score_calibration else "operating threshold"
+        lines.append(f"- The {what}: chosen on {threshold['chosen_on']} (`tadp calibrate`"
+                     if threshold.get("cross_validation") else f"- The {what}: chosen on `{threshold['chosen_on']}` "
+                     "(`tadp export --choose-threshold-on`")
+        lines[-1] += "), never on the real frames below."
+    lines.append("- The real frames (`../shared/data/kitti`) are the test set: read by this card and by the tests, "
+                 "measured once per written card.")
+    return lines
+
+
+def _reliability_rows(rows: list[dict]) -> list[str]:
+    return [f"| {r['low']:.2f}-{r['high']:.2f} | {r['detections']} | "
+            + ("-" if r["precision"] is None else f"{r['precision']:.2f}") + " |" for r in rows]
+
+
+def _calibration_section(threshold: dict) -> list[str]:
+    """The cross-validation estimates and the reliability curves :mod:`tadp.export.calibration` records."""
+    if not threshold.get("cross_validation"):
+        return []
+    lines = ["## Scores and threshold, cross-validated on real frames", "",
+             "Each real frame is scored by a model trained without it; each fold's row is measured with the score "
+             "map and threshold chosen without that fold.", "",
+             "| held-out real frames | threshold | cars found | false positives | found cars' scores |",
+             "|---|---|---|---|---|"]
+    for e in threshold["cross_validation"]:
+        scores = ", ".join(f"{v:.2f}" for v in e.get("found_scores", [])) or "-"
+        lines.append(f"| {', '.join(e['held_out'])} | {e['threshold']:.3f} | {e['found']} of {e['total']} | "
+                     f"{e['false_positives']} | {scores} |")
+    curves = threshold.get("reliability", {})
+    for key, title in (("synthetic", "synthetic split"), ("real_out_of_fold", "real frames, out of fold"),
+                       ("synthetic_uncalibrated", "synthetic split, graph scores"),
+                       ("real_out_of_fold_uncalibrated", "real frames, out of fold, graph scores")):
+        if key in curves:
+            lines += ["", f"Reliability, {title}: detections per score bin and the share that are cars.", "",
+                      "| score | detections | precision |", "|---|---|---|", *_reliability_rows(curves[key])]
+    return lines + [""]

@@ -19,7 +19,8 @@ from .labels import lidar_predictions_to_objects
 from .nms import grouped_nms
 from .points import prepare_points
 
-__all__ = ["BOX_SCHEMA", "Box", "PostProcessing", "DetectionResult", "Backend", "Pipeline", "postprocess"]
+__all__ = ["BOX_SCHEMA", "Box", "ScoreCalibration", "PostProcessing", "DetectionResult", "Backend", "Pipeline",
+           "postprocess"]
 
 
 # The version of a box's JSON form (:meth:`Box.as_dict`), which every output writes alike: the HTTP response,
@@ -58,6 +59,21 @@ class Box:
 
 
 @dataclass(frozen=True)
+class ScoreCalibration:
+    """A monotone map of the graph's scores to calibrated ones (Platt scaling on the logit):
+    ``p = sigmoid(slope * logit(s) + offset)``. Chosen by ``tadp calibrate`` so that a score reads as the share of
+    detections at that score that are real cars; monotone, so it changes no ranking and no NMS decision."""
+
+    slope: float
+    offset: float
+
+    def __call__(self, scores: np.ndarray) -> np.ndarray:
+        s = np.clip(np.asarray(scores, dtype=np.float64), 1e-7, 1 - 1e-7)
+        z = self.slope * np.log(s / (1 - s)) + self.offset
+        return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+
+
+@dataclass(frozen=True)
 class PostProcessing:
     """What the runtime does after the graph. ``score_threshold`` is the graph's own (a request can only raise
     it); ``nms_iou`` and ``max_detections`` are the rotated-NMS defaults."""
@@ -72,6 +88,9 @@ class PostProcessing:
     # The operating point a request gets when it names no threshold: chosen on a held-out split at export
     # (``tadp export --choose-threshold-on``) and recorded in the file; None: the graph's own threshold.
     operating_threshold: float | None = None
+    # Applied to the graph's scores before any threshold; with it, ``score_threshold`` and
+    # ``operating_threshold`` are on the calibrated scale.
+    score_calibration: ScoreCalibration | None = None
 
 
 @dataclass
@@ -154,6 +173,8 @@ class Pipeline:
         cloud, dropped = prepare_points(received, getattr(self.backend, "columns", 4))
         start = time.perf_counter()
         boxes, scores, labels = self.backend.raw(cloud)
+        if self.post.score_calibration is not None:
+            scores = self.post.score_calibration(scores)
         inference = time.perf_counter()
         if score_threshold is None:
             score_threshold = self.post.operating_threshold

@@ -1,12 +1,18 @@
-"""The operating threshold chosen by cross-validation over real frames and a synthetic split, and the reliability
-curve (predicted score against measured precision) that shows what a score means.
+"""The score map and the operating threshold chosen by cross-validation over real frames and a synthetic split, and
+the reliability curve (predicted score against measured precision) that shows what a score means.
+
+A focal-loss classifier's scores need not read as probabilities, and this model's are under-confident (the
+reliability curve in ``docs/model-card.md`` shows by how much), so a score is first mapped by Platt scaling
+(:func:`fit_score_calibration`) to the share of detections at that score that are cars; the map is monotone and
+changes no ranking.
 
 Real labelled frames are few (``../shared/data/kitti_adapt``: 4 frames), and the model is fine-tuned on them, so
 they are scored out of fold: each frame by a model trained without it (:class:`RealFold`: a file and the frames it
-never saw). The threshold maximises the mean of two F1 scores of :func:`tadp.core.evaluation.recall_summary`'s
-counts (cars found at BEV IoU >= 0.5 against false positives): on the synthetic split, scored by the final file,
-and on the pooled out-of-fold real frames. Each fold's estimate repeats the choice without that fold's frames and
-measures it on them, so the figure the user reads for the threshold on unseen real frames is itself unseen.
+never saw). The map is fitted on both, and the threshold (on the calibrated scale) maximises the mean of two F1
+scores of :func:`tadp.core.evaluation.recall_summary`'s counts (cars found at BEV IoU >= 0.5 against false
+positives): on the synthetic split, scored by the final file, and on the pooled out-of-fold real frames. Each fold's
+estimate repeats both choices without that fold's frames and measures them on it, so the figure the user reads for
+unseen real frames is itself unseen; the real reliability curve is drawn from those cross-fitted scores.
 """
 
 from __future__ import annotations
@@ -20,8 +26,11 @@ import numpy as np
 from tadp.core.evaluation import FrameAnnotations, recall_summary
 from tadp.core.kitti import Calibration, read_labels, read_points
 from tadp.core.labels import lidar_predictions_to_objects
+from tadp.core.pipeline import ScoreCalibration, postprocess
+from tadp.core.points import prepare_points
 
-__all__ = ["RealFold", "ScoredSplit", "score_split", "sweep", "reliability", "calibrate", "RELIABILITY_BINS"]
+__all__ = ["RealFold", "ScoredSplit", "score_split", "sweep", "reliability", "calibrate", "fit_score_calibration",
+           "RELIABILITY_BINS"]
 
 RELIABILITY_BINS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
@@ -50,6 +59,18 @@ class ScoredSplit:
         return ScoredSplit(self.gts + other.gts, self.detections + other.detections, self.calibs + other.calibs,
                            self.class_names, min(self.graph_threshold, other.graph_threshold))
 
+    def mapped(self, calibration: ScoreCalibration) -> "ScoredSplit":
+        """The same detections with calibrated scores (and the graph's threshold mapped too)."""
+        return ScoredSplit(self.gts, [(b, calibration(s), lab) for b, s, lab in self.detections], self.calibs,
+                           self.class_names, float(calibration(np.array([self.graph_threshold]))[0]))
+
+    def outcomes(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(scores [D], found_a_car [D] bool)`` of the detections counted by the evaluation (those on similar
+        classes or DontCare regions left out)."""
+        rows = [o for o in recall_summary(self.gts, self.at(self.graph_threshold), self.class_names[0])["detections"]
+                if o["outcome"] != "similar"]
+        return (np.array([o["score"] for o in rows], np.float64), np.array([o["outcome"] == "car" for o in rows]))
+
     def at(self, threshold: float) -> list[FrameAnnotations]:
         """The detections that pass ``threshold``, as evaluated annotations (boxes outside image 2 left out)."""
         out = []
@@ -71,11 +92,13 @@ def score_split(onnx_path: str | Path, root: str | Path, frames: list[str] | Non
     if not names:
         raise FileNotFoundError(f"no velodyne/*.bin under {root}")
     detector = Detector(onnx_path, threads=threads)
-    post = detector.post
+    post = detector.metadata.raw_post  # the graph's own scores: a file calibrated before is scored afresh
     split = ScoredSplit([], [], [], tuple(post.class_names), post.score_threshold)
     for name in names:
-        result = detector.detect(read_points(root / "velodyne" / f"{name}.bin"), score_threshold=post.score_threshold)
-        split.detections.append((result.array[:, :7], result.scores, result.labels))
+        cloud, _ = prepare_points(read_points(root / "velodyne" / f"{name}.bin"), 4)
+        boxes, scores, labels = postprocess(*(np.asarray(a) for a in detector.raw(cloud)), post,
+                                            score_threshold=post.score_threshold)
+        split.detections.append((boxes[:, :7], scores, labels))
         split.gts.append(FrameAnnotations.from_objects(read_labels(root / "label_2" / f"{name}.txt")))
         split.calibs.append(Calibration.from_file(root / "calib" / f"{name}.txt"))
     return split
@@ -119,10 +142,43 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def fit_score_calibration(splits: list[ScoredSplit], ridge: float = 1e-2, iterations: int = 50) -> ScoreCalibration:
+    """Platt scaling fitted by Newton's method: ``slope, offset`` minimising the log loss of "found a car" given
+    ``slope * logit(score) + offset``, each split's detections weighted to one split's worth (so a few real frames
+    count as much as many synthetic ones), with a small ``ridge`` pull towards the identity (slope 1, offset 0)
+    that keeps a separable split finite."""
+    xs, ys, ws = [], [], []
+    for split in splits:
+        scores, found = split.outcomes()
+        if len(scores) == 0:
+            continue
+        scores = np.clip(scores, 1e-6, 1 - 1e-6)
+        xs.append(np.log(scores / (1 - scores)))
+        ys.append(found.astype(np.float64))
+        ws.append(np.full(len(scores), 1.0 / len(scores)))
+    if not xs:
+        return ScoreCalibration(1.0, 0.0)
+    x, y, w = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
+    features = np.stack([x, np.ones_like(x)], 1)
+    theta = np.array([1.0, 0.0])
+    prior = np.array([1.0, 0.0])
+    for _ in range(iterations):
+        p = 1 / (1 + np.exp(-features @ theta))
+        gradient = features.T @ (w * (p - y)) + ridge * (theta - prior)
+        hessian = (features * (w * p * (1 - p))[:, None]).T @ features + ridge * np.eye(2)
+        step = np.linalg.solve(hessian, gradient)
+        theta = theta - step
+        if np.abs(step).max() < 1e-10:
+            break
+    return ScoreCalibration(float(theta[0]), float(theta[1]))
+
+
 def calibrate(onnx_path: str | Path, synthetic: str | Path, folds: list[RealFold], synthetic_frames: int | None = None,
-              threads: int = 2, step: float = 0.025) -> dict:
-    """The operating threshold of ``onnx_path`` and the evidence for it (see the module docstring): the record
-    :func:`tadp.export.threshold.write_operating_threshold` writes into the file."""
+              threads: int = 2, step: float = 0.025) -> tuple[dict, dict]:
+    """The score map and the operating threshold of ``onnx_path``, and the evidence for them (see the module
+    docstring): ``(threshold record, score calibration record)``, as
+    :func:`tadp.export.threshold.write_operating_threshold` writes them into the file. The threshold is on the
+    calibrated scale."""
     if not folds:
         raise ValueError("calibrate needs at least one real fold (a file and the frames it was trained without)")
     seen = [f for fold in folds for f in fold.frames]
@@ -131,30 +187,62 @@ def calibrate(onnx_path: str | Path, synthetic: str | Path, folds: list[RealFold
     synthetic = Path(synthetic)
     names = sorted(p.stem for p in (synthetic / "velodyne").glob("*.bin"))[:synthetic_frames]
     synth = score_split(onnx_path, synthetic, names, threads)
-    real_parts = [score_split(fold.onnx, fold.root, list(fold.frames), threads) for fold in folds]
-    candidates = np.round(np.arange(max(synth.graph_threshold, 0.05), 0.951, step), 4)
-    synth_rows = sweep(synth, candidates)
-    part_rows = [sweep(part, candidates) for part in real_parts]
-    pooled = _pool(part_rows)
+    parts = [score_split(fold.onnx, fold.root, list(fold.frames), threads) for fold in folds]
+    def candidates_for(mapping: ScoreCalibration) -> np.ndarray:
+        """The graph's own threshold on the calibrated scale (nothing scores below it), then a grid above it."""
+        floor = round(float(mapping(np.array([synth.graph_threshold]))[0]), 4)
+        grid = np.round(np.arange(0.05, 0.951, step), 4)
+        return np.concatenate([[floor], grid[grid > floor]])
+
+    def fitted(real_parts: list[ScoredSplit]) -> ScoreCalibration:
+        return fit_score_calibration([synth, sum(real_parts[1:], real_parts[0])] if real_parts else [synth])
+
+    mapping = fitted(parts)
+    candidates = candidates_for(mapping)
+    synth_rows = sweep(synth.mapped(mapping), candidates)
+    pooled = _pool([sweep(part.mapped(mapping), candidates) for part in parts])
     best = _choose(synth_rows, pooled)
-    estimates = []
+    # Each fold: the map and the threshold chosen without it, measured on it.
+    estimates, held_out = [], []
     for k, fold in enumerate(folds):
-        others = _pool([rows for j, rows in enumerate(part_rows) if j != k]) if len(folds) > 1 else None
-        chosen = _choose(synth_rows, others) if others else int(np.argmax([r["f1"] for r in synth_rows]))
-        estimates.append({"held_out": list(fold.frames), "threshold": float(candidates[chosen]),
-                          **{key: part_rows[k][chosen][key] for key in ("found", "total", "false_positives",
-                                                                        "frames")}})
-    real = sum(real_parts[1:], real_parts[0])
-    return {"value": float(candidates[best]),
-            "chosen_on": f"{synthetic} ({len(names)} synthetic frames) and {len(seen)} real frames of "
-                         f"{folds[0].root} scored out of fold ({len(folds)} folds)",
-            "metric": "mean of the F1 of cars found at BEV IoU >= 0.5 against false positives on the synthetic "
-                      "split and on the pooled out-of-fold real frames",
-            "at_value": {"synthetic": synth_rows[best], "real_out_of_fold": pooled[best]},
-            "cross_validation": estimates,
-            "folds": [{"frames": list(f.frames), "file": f.onnx.name, "sha256": _sha256(Path(f.onnx))} for f in folds],
-            "reliability": {"synthetic": reliability(synth), "real_out_of_fold": reliability(real)},
-            "graph_threshold": synth.graph_threshold}
+        others = [part for j, part in enumerate(parts) if j != k]
+        mapping_k = fitted(others)
+        candidates_k = candidates_for(mapping_k)
+        synth_k = sweep(synth.mapped(mapping_k), candidates_k)
+        others_rows = _pool([sweep(part.mapped(mapping_k), candidates_k) for part in others]) if others else None
+        chosen = _choose(synth_k, others_rows) if others_rows else int(np.argmax([r["f1"] for r in synth_k]))
+        here = parts[k].mapped(mapping_k)
+        counts = _counts(here, candidates_k[chosen])
+        estimates.append({"held_out": list(fold.frames), "threshold": float(candidates_k[chosen]),
+                          "slope": round(mapping_k.slope, 4), "offset": round(mapping_k.offset, 4),
+                          **{key: counts[key] for key in ("found", "total", "false_positives", "frames")},
+                          "found_scores": _found_scores(here, candidates_k[chosen])})
+        held_out.append(here)
+    real = sum(parts[1:], parts[0])
+    cross_fitted = sum(held_out[1:], held_out[0])
+    source = (f"{synthetic} ({len(names)} synthetic frames) and {len(seen)} real frames of {folds[0].root} scored "
+              f"out of fold ({len(folds)} folds)")
+    threshold = {"value": float(candidates[best]), "chosen_on": source,
+                 "metric": "mean of the F1 of cars found at BEV IoU >= 0.5 against false positives on the synthetic "
+                           "split and on the pooled out-of-fold real frames, on the calibrated scale",
+                 "at_value": {"synthetic": synth_rows[best], "real_out_of_fold": pooled[best]},
+                 "cross_validation": estimates,
+                 "folds": [{"frames": list(f.frames), "file": f.onnx.name, "sha256": _sha256(Path(f.onnx))}
+                           for f in folds],
+                 "reliability": {"synthetic": reliability(synth.mapped(mapping)),
+                                 "real_out_of_fold": reliability(cross_fitted),
+                                 "synthetic_uncalibrated": reliability(synth),
+                                 "real_out_of_fold_uncalibrated": reliability(real)},
+                 "graph_threshold": synth.graph_threshold}
+    score_map = {"kind": "platt", "slope": mapping.slope, "offset": mapping.offset, "fitted_on": source,
+                 "formula": "sigmoid(slope * logit(score) + offset)"}
+    return threshold, score_map
+
+
+def _found_scores(split: ScoredSplit, threshold: float) -> list[float]:
+    """The scores of the detections that found a car at ``threshold``."""
+    summary = recall_summary(split.gts, split.at(threshold), split.class_names[0])
+    return sorted(round(c["score"], 4) for c in summary["cars"] if c["found"])
 
 
 def _pool(parts: list[list[dict]]) -> list[dict]:

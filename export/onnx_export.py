@@ -136,16 +136,17 @@ def _metadata(model: SingleStageDetector, checkpoint: str | Path | None, seed: i
 
 
 def _checkpoint_operating_threshold(checkpoint: str | Path | None) -> dict[str, str]:
-    """The operating threshold a ``.safetensors`` checkpoint records (``tadp.operating_threshold``, chosen on a
-    held-out split by :mod:`tadp.export.threshold`), to carry into the file."""
+    """The operating threshold and score map a ``.safetensors`` checkpoint records (``tadp.operating_threshold``,
+    ``tadp.score_calibration``: :mod:`tadp.export.threshold`, :mod:`tadp.export.calibration`), to carry into the
+    file."""
     if checkpoint is None or Path(checkpoint).suffix != ".safetensors":
         return {}
     from safetensors import safe_open
 
     with safe_open(str(checkpoint), "pt") as f:
         metadata = f.metadata() or {}
-    key = "tadp.operating_threshold"
-    return {key: metadata[key]} if key in metadata else {}
+    keys = ("tadp.operating_threshold", "tadp.score_calibration")
+    return {key: metadata[key] for key in keys if key in metadata}
 
 
 def save_checked(model: onnx.ModelProto, path: str | Path, metadata: dict[str, str], check: bool = True) -> None:

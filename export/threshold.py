@@ -19,7 +19,10 @@ from tadp.core.kitti import Calibration, read_labels, read_points
 from tadp.core.labels import lidar_predictions_to_objects
 
 __all__ = ["choose_operating_threshold", "threshold_sweep", "write_operating_threshold",
-           "record_in_checkpoint"]
+           "record_in_checkpoint", "OPERATING_THRESHOLD_KEY", "SCORE_CALIBRATION_KEY"]
+
+OPERATING_THRESHOLD_KEY = "tadp.operating_threshold"
+SCORE_CALIBRATION_KEY = "tadp.score_calibration"
 
 
 def threshold_sweep(gts: list[FrameAnnotations], detections: list[tuple], class_names, calibs: list[Calibration],
@@ -65,19 +68,30 @@ def choose_operating_threshold(onnx_path: str | Path, split: str | Path, threads
             "graph_threshold": post.score_threshold}
 
 
-def write_operating_threshold(onnx_path: str | Path, record: dict) -> None:
-    """Record ``record`` (from :func:`choose_operating_threshold`) in the file's metadata, in place."""
+def write_operating_threshold(onnx_path: str | Path, record: dict, score_calibration: dict | None = None) -> None:
+    """Record ``record`` (from :func:`choose_operating_threshold` or :func:`tadp.export.calibration.calibrate`)
+    in the file's metadata, in place; with ``score_calibration`` (``{"slope", "offset", ...}``) the runtime's
+    score map too, and without it any earlier one is removed (the record's threshold is on the raw scale)."""
     from .onnx_export import save_checked
 
     model = onnx.load(str(onnx_path))
     props = {p.key: p.value for p in model.metadata_props}
-    props["tadp.operating_threshold"] = json.dumps(record)
+    props.update(_threshold_props(record, score_calibration))
+    if score_calibration is None:
+        props.pop(SCORE_CALIBRATION_KEY, None)
     save_checked(model, onnx_path, props, check=False)  # only the metadata changed
 
 
-def record_in_checkpoint(checkpoint: str | Path, record: dict) -> None:
-    """Record the operating threshold in a ``.safetensors`` checkpoint's metadata (tensors unchanged), so that
-    every later ``tadp export`` of it carries the threshold."""
+def _threshold_props(record: dict, score_calibration: dict | None) -> dict[str, str]:
+    props = {OPERATING_THRESHOLD_KEY: json.dumps(record)}
+    if score_calibration is not None:
+        props[SCORE_CALIBRATION_KEY] = json.dumps(score_calibration)
+    return props
+
+
+def record_in_checkpoint(checkpoint: str | Path, record: dict, score_calibration: dict | None = None) -> None:
+    """Record the operating threshold (and the score map, where given) in a ``.safetensors`` checkpoint's
+    metadata (tensors unchanged), so that every later ``tadp export`` of it carries them."""
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file
 
@@ -85,5 +99,7 @@ def record_in_checkpoint(checkpoint: str | Path, record: dict) -> None:
     with safe_open(str(checkpoint), "pt") as f:
         metadata = dict(f.metadata() or {})
     tensors = load_file(str(checkpoint))
-    metadata["tadp.operating_threshold"] = json.dumps(record)
+    metadata.update(_threshold_props(record, score_calibration))
+    if score_calibration is None:
+        metadata.pop(SCORE_CALIBRATION_KEY, None)
     save_file(tensors, str(checkpoint), metadata=metadata)

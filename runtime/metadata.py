@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import numpy as np
+
 from tadp.core.precision import canonical_precision
 
-from tadp.core.pipeline import PostProcessing
+from tadp.core.pipeline import PostProcessing, ScoreCalibration
 
 __all__ = ["ModelMetadata"]
 
@@ -32,6 +34,8 @@ class ModelMetadata:
     calibration: dict | None = None  # int8 only: the calibration set and method
     point_columns: tuple[str, ...] = ("x", "y", "z", "reflectance")  # what the graph reads per point, in order
     nms_groups: tuple[tuple[int, ...], ...] | None = None  # labels suppressed together (CenterPoint's heads)
+    # {"slope", "offset", ...} when tadp calibrate fitted a score map: the runtime reports calibrated scores
+    score_calibration: dict | None = None
 
     @property
     def columns(self) -> int:
@@ -44,9 +48,20 @@ class ModelMetadata:
 
     @property
     def post(self) -> PostProcessing:
+        """The runtime's post-processing; with a score calibration, every score and threshold on its scale (the
+        graph's own threshold mapped through it)."""
         operating = self.operating_threshold["value"] if self.operating_threshold else None
+        mapping = (ScoreCalibration(float(self.score_calibration["slope"]), float(self.score_calibration["offset"]))
+                   if self.score_calibration else None)
+        floor = float(mapping(np.array([self.score_threshold]))[0]) if mapping else self.score_threshold
+        return PostProcessing(self.class_names, floor, self.nms_iou, self.max_detections, self.nms_groups, operating,
+                              mapping)
+
+    @property
+    def raw_post(self) -> PostProcessing:
+        """The post-processing on the graph's own scores (no calibration, the graph's threshold)."""
         return PostProcessing(self.class_names, self.score_threshold, self.nms_iou, self.max_detections,
-                              self.nms_groups, operating)
+                              self.nms_groups)
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
@@ -74,4 +89,6 @@ class ModelMetadata:
             calibration=json.loads(props["tadp.calibration"]) if "tadp.calibration" in props else None,
             point_columns=tuple(json.loads(props.get("tadp.point_columns", '["x", "y", "z", "reflectance"]'))),
             nms_groups=(tuple(tuple(g) for g in nms["groups"]) if nms.get("groups") is not None else None),
+            score_calibration=(json.loads(props["tadp.score_calibration"])
+                               if "tadp.score_calibration" in props else None),
         )

@@ -34,6 +34,17 @@ def kitti_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def adapt_dir(kitti_dir) -> Path:
+    """The real labelled adaptation frames (``TADP_ADAPT_DIR``, else ``kitti_adapt`` beside the test frames)."""
+    path = Path(os.environ.get("TADP_ADAPT_DIR") or kitti_dir.parent / "kitti_adapt")
+    if not (path / "velodyne").is_dir():
+        if os.environ.get("CI"):
+            pytest.fail(f"no adaptation frames at {path} in CI; the tests that read them must run there")
+        pytest.skip(f"real adaptation frames not available at {path}: set TADP_ADAPT_DIR")
+    return path
+
+
+@pytest.fixture(scope="session")
 def shipped_onnx(tmp_path_factory, worker_id):
     """The default preset exported once per test run, with the shipped checkpoint when it is in the checkout.
 

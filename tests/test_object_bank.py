@@ -5,8 +5,6 @@ so each rule is checked against what the sensor would have returned for the same
 from __future__ import annotations
 
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,19 +224,15 @@ def test_no_pasting_leaves_the_sample_as_it_is():
     assert ObjectBank([_bank_car(10.0, 0.0)]).paste(sample, np.random.default_rng(0), config) is sample
 
 
-ADAPT = Path(os.environ.get("TADP_KITTI_DIR", "../shared/data/kitti")).parent / "kitti_adapt"
-
-
-@pytest.mark.skipif(not (ADAPT / "velodyne").is_dir(), reason=f"no real adaptation frames at {ADAPT}")
-def test_bank_of_the_real_adaptation_frames():
-    bank = ObjectBank.from_kitti(ADAPT)
+def test_bank_of_the_real_adaptation_frames(adapt_dir):
+    bank = ObjectBank.from_kitti(adapt_dir)
     summary = bank.summary()
     # 17 cars in all; the one with 3 points in its box is below the bank's 10-point floor.
     assert summary["objects"]["Car"] == 16
     assert summary["objects"]["Pedestrian"] + summary["objects"]["Cyclist"] >= 20
     for obj in bank.objects:
         assert points_in_boxes(obj.points, _grown(obj.box)[None])[0].all()
-    real = KittiDataset(ADAPT, ["000142"])[0]
+    real = KittiDataset(adapt_dir, ["000142"])[0]
     out = bank.paste(real, np.random.default_rng(0), PasteConfig(cars=3, negatives=2))
     assert len(out.gt_boxes) > len(real.gt_boxes)
     assert bev_overlap(out.gt_boxes[len(real.gt_boxes):].astype(np.float64),

@@ -375,7 +375,8 @@ def test_real_scans_replace_backgrounds_and_lend_their_objects(tmp_path):
     save_file({k: v.contiguous() for k, v in build_model("tiny", seed=7).state_dict().items()}, str(init))
     bank = PasteConfig(cars=2, negatives=0)
     base = dict(epochs=2, batch_size=2, threads=1, precision="f32", gt_sampling_target=4,
-                real_data=str(tmp_path / "real"), real_frames=("000000", "000001"), real_share=0.5, bank=bank, init=str(init))
+                real_data=str(tmp_path / "real"), real_frames=("000000", "000001"), real_share=0.5, bank=bank,
+                init=str(init))
     config = TrainConfig(**base)
     real = RealScans.from_config(config)
     assert real.frames.frames == ["000000", "000001"] and {o.frame for o in real.bank.objects} <= {"000000", "000001"}

@@ -75,15 +75,16 @@ def _calibrate(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise SystemExit(f"tadp calibrate: no file {path}")
     try:
-        record = calibrate(args.onnx, args.synthetic, folds, synthetic_frames=args.synthetic_frames,
-                           threads=args.threads)
+        record, score_map = calibrate(args.onnx, args.synthetic, folds, synthetic_frames=args.synthetic_frames,
+                                      threads=args.threads)
     except (ValueError, FileNotFoundError) as error:
         raise SystemExit(f"tadp calibrate: {error}") from None
-    write_operating_threshold(args.onnx, record)
+    write_operating_threshold(args.onnx, record, score_map)
     if args.record_in_checkpoint:
-        record_in_checkpoint(args.record_in_checkpoint, record)
-        print(f"recorded in {args.record_in_checkpoint}: later exports of it carry the threshold")
-    write_reports((args.json, json.dumps(record, indent=1)))
+        record_in_checkpoint(args.record_in_checkpoint, record, score_map)
+        print(f"recorded in {args.record_in_checkpoint}: later exports of it carry the score map and the threshold")
+    write_reports((args.json, json.dumps({"operating_threshold": record, "score_calibration": score_map}, indent=1)))
+    print(f"score map: sigmoid({score_map['slope']:.3f} * logit(score) + {score_map['offset']:.3f})")
     synth, real = record["at_value"]["synthetic"], record["at_value"]["real_out_of_fold"]
     print(f"operating threshold {record['value']}: synthetic {synth['found']}/{synth['total']} cars, "
           f"{synth['false_positives']} false positives; real out of fold {real['found']}/{real['total']} cars, "
@@ -91,7 +92,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     for estimate in record["cross_validation"]:
         print(f"  held out {','.join(estimate['held_out'])}: threshold {estimate['threshold']} chosen without them "
               f"finds {estimate['found']}/{estimate['total']} cars there, {estimate['false_positives']} false "
-              f"positives")
+              f"positives, found cars scoring {estimate['found_scores']}")
     return 0
 
 
@@ -225,8 +226,9 @@ def register(commands) -> None:
     export.set_defaults(run=_export)
 
     calibration = commands.add_parser(
-        "calibrate", help="choose the operating threshold by cross-validation over real frames scored out of fold "
-                          "and a synthetic split; record it and the reliability curve in the file")
+        "calibrate", help="fit the score map and choose the operating threshold by cross-validation over real "
+                          "frames scored out of fold and a synthetic split; record both and the reliability curve "
+                          "in the file")
     calibration.add_argument("--onnx", default=DEFAULT_ONNX, help="the file to calibrate (its metadata is updated)")
     calibration.add_argument("--synthetic", required=True, help="held-out synthetic split (KITTI format)")
     calibration.add_argument("--synthetic-frames", type=int, default=None, help="its first N frames (default: all)")
