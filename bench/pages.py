@@ -81,7 +81,9 @@ def performance_page(reports: list[dict], stamp: dict) -> str:
              "## Machine", "",
              f"- CPU: {first['machine']['cpu']}, {first['machine']['cores']} cores; instruction sets: "
              f"{', '.join(first['machine'].get('isa', [])) or 'none of those listed'}",
-             f"- fp32 GEMM peak: {first['gemm_peak_gflops']:.0f} GFLOP/s",
+             f"- fp32 GEMM peak: {first['gemm_peak_gflops']:.0f} GFLOP/s"
+             + (f"; int8 GEMM peak (onnxruntime MatMulInteger, u8 x s8, 7-bit weights): "
+                f"{first['int8_gemm_peak_gops']:.0f} GOP/s" if "int8_gemm_peak_gops" in first else ""),
              f"- threads: {first['threads']}; medians of {first['repeat']} runs", ""]
     for report in reports:
         lines += [f"## `{report['preset']}`", "", to_markdown(report), ""]

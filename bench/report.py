@@ -28,7 +28,8 @@ def _summary(report: dict) -> list[str]:
     lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}; {isa}); preset "
              f"`{report['preset']}`; {report['threads']} threads for every contender (spconv: 1); medians of "
              f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s"
-             f"{measured}.",
+             f"{measured}" + (f"; int8 GEMM peak (onnxruntime): {report['int8_gemm_peak_gops']:.0f} GOP/s"
+                              if "int8_gemm_peak_gops" in report else "") + ".",
              "", "| cloud | points | voxels | onnxruntime ms | PyTorch eager ms | speed-up | NMS ms | "
                  "spconv backbone (1 thr) ms | our backbone, torch (1 thr) ms |",
              "|---|---|---|---|---|---|---|---|---|"]

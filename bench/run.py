@@ -32,7 +32,7 @@ import numpy as np
 
 from .service_load import serve_and_load
 from .openvino_profile import openvino_stage_worker
-from .peak import gemm_peak
+from .peak import gemm_peak, int8_gemm_peak
 from .ort_profile import onnx_worker
 from .report import to_markdown
 from .runtimes import runtime_worker
@@ -104,6 +104,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
     # Measured before and after the model's timings: the higher is the machine's peak in this run.
     report["gemm_peak_measurements_gflops"] = [peak_before, gemm_peak(threads)]
     report["gemm_peak_gflops"] = max(report["gemm_peak_measurements_gflops"])
+    report["int8_gemm_peak_gops"] = int8_gemm_peak(threads)
     return report
 
 

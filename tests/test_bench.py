@@ -17,6 +17,7 @@ def test_quick_benchmark(kitti_dir):
     # test worker during either run put the profiled stages at 3.8x the end-to-end time (CI, 2 workers).
     report = run_benchmark("tiny", None, frames, threads=1, repeat=3, quick=True, service_requests=2)
     assert report["gemm_peak_gflops"] == max(report["gemm_peak_measurements_gflops"]) > 1
+    assert report["int8_gemm_peak_gops"] > 1 and "int8 GEMM peak" in to_markdown(report)
     flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").exists() else []
     assert report["machine"]["isa"] == [f for f in report["machine"]["isa"] if f in flags]  # read, not assumed
     assert report["machine"]["cpu"] in to_markdown(report)
@@ -227,3 +228,20 @@ def test_a_fast_stage_gets_more_runs_and_its_median():
     calls.clear()
     stage_median_ms(stage(10.0), repeat=3, budget_ms=100.0)
     assert 1 + 3 <= len(calls) <= 1 + 10  # about 100 / 10 runs (sleep overshoots, so maybe fewer)
+
+
+def test_int8_gemm_yardstick_computes_the_exact_integer_product():
+    """The int8 peak times a GEMM that is right: onnxruntime's MatMulInteger against numpy's int64 product of the
+    zero-point-shifted operands, bit for bit, on odd sizes (kernel edges) and an empty batch, with the yardstick's
+    7-bit weights (full-range ones saturate int16 pair sums on CPUs without VNNI)."""
+    from tadp.bench.peak import int8_gemm_peak, int8_gemm_session
+
+    rng = np.random.default_rng(0)
+    session, weights = int8_gemm_session(37, 19, threads=1)
+    for m in (0, 1, 5, 64):
+        a = rng.integers(0, 256, (m, 37), dtype=np.uint8)
+        expected = (a.astype(np.int64) - 128) @ weights.astype(np.int64)
+        (y,) = session.run(None, {"a": a})
+        assert y.dtype == np.int32 and y.shape == (m, 19)
+        np.testing.assert_array_equal(y, expected)
+    assert int8_gemm_peak(1, repeat=2, size=128) > 0.1
