@@ -71,14 +71,13 @@ def choose_operating_threshold(onnx_path: str | Path, split: str | Path, threads
 def write_operating_threshold(onnx_path: str | Path, record: dict, score_calibration: dict | None = None) -> None:
     """Record ``record`` (from :func:`choose_operating_threshold` or :func:`tadp.export.calibration.calibrate`)
     in the file's metadata, in place; with ``score_calibration`` (``{"slope", "offset", ...}``) the runtime's
-    score map too, and without it any earlier one is removed (the record's threshold is on the raw scale)."""
+    score map too. Without it a map the file already has stays: a threshold chosen on this file's scores
+    (:func:`choose_operating_threshold`) is on that map's scale."""
     from .onnx_export import save_checked
 
     model = onnx.load(str(onnx_path))
     props = {p.key: p.value for p in model.metadata_props}
     props.update(_threshold_props(record, score_calibration))
-    if score_calibration is None:
-        props.pop(SCORE_CALIBRATION_KEY, None)
     save_checked(model, onnx_path, props, check=False)  # only the metadata changed
 
 
@@ -100,6 +99,4 @@ def record_in_checkpoint(checkpoint: str | Path, record: dict, score_calibration
         metadata = dict(f.metadata() or {})
     tensors = load_file(str(checkpoint))
     metadata.update(_threshold_props(record, score_calibration))
-    if score_calibration is None:
-        metadata.pop(SCORE_CALIBRATION_KEY, None)
     save_file(tensors, str(checkpoint), metadata=metadata)

@@ -147,9 +147,9 @@ def test_the_runtime_reports_calibrated_scores_and_thresholds(shipped_onnx, tmp_
     np.testing.assert_array_equal(mapped.array, low.array)  # monotone: the same boxes in the same order
     default = calibrated.detect(points)  # the operating threshold, on the calibrated scale
     assert (default.scores >= 0.6).all() and len(default.scores) == int((mapping(low.scores) >= 0.6).sum())
-    # Written again without a map, the file reports raw scores again.
+    # A threshold written again without a map keeps the map: it was chosen on these (calibrated) scores.
     write_operating_threshold(path, {"value": 0.3})
-    assert Detector(path, threads=1).post.score_calibration is None
+    assert Detector(path, threads=1).post.score_calibration == mapping
 
 
 def test_calibrate_refuses_overlapping_folds(tmp_path):

@@ -77,7 +77,7 @@ def test_runtime_applies_the_operating_threshold(shipped_onnx, kitti_dir, tmp_pa
     shutil.copy(shipped_onnx[0], path)
     points = load_frame(kitti_dir, "000008")
     before = Detector(path, threads=1)
-    everything = before.detect(points)
+    everything = before.detect(points, score_threshold=before.post.score_threshold)  # all the graph returns
     assert len(everything.scores) >= 2, "the shipped model finds at least two boxes on 000008"
     # Between the best and the worst kept score: the operating threshold must cut some boxes, not all.
     cut = float((everything.scores.max() + everything.scores.min()) / 2)
