@@ -8,8 +8,10 @@ before NMS, so everything after that is written once, here.
 
 from __future__ import annotations
 
+import json
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -20,7 +22,7 @@ from .nms import grouped_nms
 from .points import prepare_points
 
 __all__ = ["BOX_SCHEMA", "Box", "ScoreCalibration", "PostProcessing", "DetectionResult", "Backend", "Pipeline",
-           "postprocess"]
+           "postprocess", "with_recorded_choices", "OPERATING_THRESHOLD_KEY", "SCORE_CALIBRATION_KEY"]
 
 
 # The version of a box's JSON form (:meth:`Box.as_dict`), which every output writes alike: the HTTP response,
@@ -91,6 +93,23 @@ class PostProcessing:
     # Applied to the graph's scores before any threshold; with it, ``score_threshold`` and
     # ``operating_threshold`` are on the calibrated scale.
     score_calibration: ScoreCalibration | None = None
+
+
+OPERATING_THRESHOLD_KEY = "tadp.operating_threshold"
+SCORE_CALIBRATION_KEY = "tadp.score_calibration"
+
+
+def with_recorded_choices(post: PostProcessing, props: Mapping[str, str]) -> PostProcessing:
+    """``post`` (the graph's own scores and threshold) with what a file's or a checkpoint's metadata records:
+    the operating threshold (``tadp.operating_threshold``) and the score map (``tadp.score_calibration``); with a
+    map, the graph's threshold is mapped onto the calibrated scale too."""
+    operating = json.loads(props[OPERATING_THRESHOLD_KEY])["value"] if OPERATING_THRESHOLD_KEY in props else None
+    mapping = None
+    if SCORE_CALIBRATION_KEY in props:
+        record = json.loads(props[SCORE_CALIBRATION_KEY])
+        mapping = ScoreCalibration(float(record["slope"]), float(record["offset"]))
+    floor = float(mapping(np.array([post.score_threshold]))[0]) if mapping else post.score_threshold
+    return replace(post, score_threshold=floor, operating_threshold=operating, score_calibration=mapping)
 
 
 @dataclass

@@ -145,8 +145,9 @@ def _checkpoint_operating_threshold(checkpoint: str | Path | None) -> dict[str, 
 
     with safe_open(str(checkpoint), "pt") as f:
         metadata = f.metadata() or {}
-    keys = ("tadp.operating_threshold", "tadp.score_calibration")
-    return {key: metadata[key] for key in keys if key in metadata}
+    from tadp.core.pipeline import OPERATING_THRESHOLD_KEY, SCORE_CALIBRATION_KEY
+
+    return {key: metadata[key] for key in (OPERATING_THRESHOLD_KEY, SCORE_CALIBRATION_KEY) if key in metadata}
 
 
 def save_checked(model: onnx.ModelProto, path: str | Path, metadata: dict[str, str], check: bool = True) -> None:

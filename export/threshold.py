@@ -17,12 +17,10 @@ import onnx
 from tadp.core.evaluation import FrameAnnotations, recall_summary
 from tadp.core.kitti import Calibration, read_labels, read_points
 from tadp.core.labels import lidar_predictions_to_objects
+from tadp.core.pipeline import OPERATING_THRESHOLD_KEY, SCORE_CALIBRATION_KEY
 
 __all__ = ["choose_operating_threshold", "threshold_sweep", "write_operating_threshold",
-           "record_in_checkpoint", "OPERATING_THRESHOLD_KEY", "SCORE_CALIBRATION_KEY"]
-
-OPERATING_THRESHOLD_KEY = "tadp.operating_threshold"
-SCORE_CALIBRATION_KEY = "tadp.score_calibration"
+           "record_in_checkpoint"]
 
 
 def threshold_sweep(gts: list[FrameAnnotations], detections: list[tuple], class_names, calibs: list[Calibration],

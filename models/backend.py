@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tadp.core.pipeline import Pipeline, PostProcessing
+from tadp.core.pipeline import Pipeline, PostProcessing, with_recorded_choices
 from tadp.core.points import as_points
 
 from .build import build_model, default_checkpoint, describe_weights
@@ -20,16 +20,19 @@ __all__ = ["TorchBackend", "torch_pipeline"]
 class TorchBackend:
     """``SingleStageDetector.predict`` behind the :class:`~tadp.core.pipeline.Backend` interface.
 
-    ``weights`` says which weights ran, in the words ``tadp export`` writes into a file's metadata."""
+    ``weights`` says which weights ran, in the words ``tadp export`` writes into a file's metadata; ``recorded``:
+    the checkpoint's metadata, whose operating threshold and score map apply as a file exported from it applies
+    them."""
 
     name = "torch"
 
-    def __init__(self, model: SingleStageDetector, weights: str):
+    def __init__(self, model: SingleStageDetector, weights: str, recorded: dict[str, str] | None = None):
         self.model = model.eval()
         self.weights = weights
         post = model.config.post
-        self.post = PostProcessing(tuple(model.config.class_names), post.score_threshold, post.nms_iou,
-                                   post.max_detections, model.config.nms_groups)
+        self.post = with_recorded_choices(PostProcessing(tuple(model.config.class_names), post.score_threshold,
+                                                         post.nms_iou, post.max_detections, model.config.nms_groups),
+                                          recorded or {})
         self.columns = model.config.point_features
         self.point_columns = model.config.point_columns
 
@@ -52,4 +55,13 @@ def torch_pipeline(preset: str, checkpoint: str | Path | None = None, *, untrain
     if checkpoint is None and not untrained:
         checkpoint = default_checkpoint(preset)
     model = build_model(preset, checkpoint)
-    return Pipeline(TorchBackend(model, describe_weights(checkpoint)))
+    return Pipeline(TorchBackend(model, describe_weights(checkpoint), _checkpoint_metadata(checkpoint)))
+
+
+def _checkpoint_metadata(checkpoint: str | Path | None) -> dict[str, str]:
+    if checkpoint is None or Path(checkpoint).suffix != ".safetensors":
+        return {}
+    from safetensors import safe_open
+
+    with safe_open(str(checkpoint), "pt") as f:
+        return dict(f.metadata() or {})

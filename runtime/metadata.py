@@ -5,11 +5,9 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import numpy as np
-
 from tadp.core.precision import canonical_precision
 
-from tadp.core.pipeline import PostProcessing, ScoreCalibration
+from tadp.core.pipeline import PostProcessing, with_recorded_choices
 
 __all__ = ["ModelMetadata"]
 
@@ -50,12 +48,7 @@ class ModelMetadata:
     def post(self) -> PostProcessing:
         """The runtime's post-processing; with a score calibration, every score and threshold on its scale (the
         graph's own threshold mapped through it)."""
-        operating = self.operating_threshold["value"] if self.operating_threshold else None
-        mapping = (ScoreCalibration(float(self.score_calibration["slope"]), float(self.score_calibration["offset"]))
-                   if self.score_calibration else None)
-        floor = float(mapping(np.array([self.score_threshold]))[0]) if mapping else self.score_threshold
-        return PostProcessing(self.class_names, floor, self.nms_iou, self.max_detections, self.nms_groups, operating,
-                              mapping)
+        return with_recorded_choices(self.raw_post, self.raw)
 
     @property
     def raw_post(self) -> PostProcessing:
