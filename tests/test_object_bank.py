@@ -217,6 +217,18 @@ def test_a_scene_car_hidden_by_a_pasted_one_is_ignored_not_taught(height, hidden
         assert len(out.ignore_boxes) == 0
 
 
+def test_an_object_hidden_from_the_sensor_leaves_no_trace():
+    # A 2 m wide wall 6 m away hides the bank car's place at 10 m, while the ground beside the place stays in
+    # sight: the place passes every rule but visibility, the car is not pasted, and the scene loses no point to
+    # its box or its shadow.
+    wall = np.array([6.0, 0.0, GROUND + 2.0, 0.4, 2.0, 4.0, 0.0])
+    sample = _scene([wall], [])
+    config = PasteConfig(cars=1, negatives=0, rotation=0.0, mirror=0.0, shift=0.0)
+    bank = ObjectBank([_bank_car(10.0, 0.0)])
+    assert bank._placed(bank.cars[0], sample.points, np.zeros((0, 7)), np.random.default_rng(0), config) is not None
+    assert bank.paste(sample, np.random.default_rng(0), config) is sample
+
+
 def test_no_pasting_leaves_the_sample_as_it_is():
     sample = _scene([], [])
     assert ObjectBank([]).paste(sample, np.random.default_rng(0)) is sample

@@ -320,15 +320,20 @@ class ObjectBank:
         boxes = np.array(pasted_boxes)
         grown = boxes.copy()
         grown[:, 3:6] += 0.2
-        scene = scene[~points_in_boxes(scene, grown).any(axis=0)]
+        inside = points_in_boxes(scene, grown)
         owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(pasted_points)])
         objects = np.concatenate(pasted_points)
-        keep_scene, keep_objects = occlude(scene, objects)
-        # The pasted objects hide each other too: the nearest return of each cell among them is kept.
+        # What of each object the sensor would still see: not behind a nearer scene return, and (the pasted
+        # objects hide each other too) the nearest return of each cell among them.
+        _, keep_objects = occlude(scene[~inside.any(axis=0)], objects)
         keep_objects &= rescan(objects)
-        kept_counts = np.bincount(owner[keep_objects], minlength=len(boxes))
-        survivors = kept_counts >= config.min_points
+        survivors = np.bincount(owner[keep_objects], minlength=len(boxes)) >= config.min_points
+        if not survivors.any():
+            return sample
+        # Only the objects that stay are cut into the scene and cast shadows: one that failed leaves no trace.
         objects = objects[keep_objects & survivors[owner]]
+        scene = scene[~inside[survivors].any(axis=0)]
+        keep_scene, _ = occlude(scene, objects)
         new_scene = scene[keep_scene]
         gt, ignore = sample.gt_boxes, sample.ignore_boxes
         if len(gt):  # a scene box the pasted objects emptied is no longer something to learn
