@@ -219,7 +219,8 @@ def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | 
 def _real_data(record: dict) -> str | None:
     """The real folder the last part of the training read (``tadp train --real``), if any."""
     parts = record.get("configs") or [record.get("config") or {}]
-    return parts[-1].get("real_data") if parts else None
+    folder = parts[-1].get("real_data") if parts else None
+    return Path(folder).name if folder else None  # the folder's name: where it lies differs between machines
 
 
 def _choices(threshold: dict, metadata, real_data: str | None) -> list[str]:

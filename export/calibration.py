@@ -220,8 +220,8 @@ def calibrate(onnx_path: str | Path, synthetic: str | Path, folds: list[RealFold
         held_out.append(here)
     real = sum(parts[1:], parts[0])
     cross_fitted = sum(held_out[1:], held_out[0])
-    source = (f"{synthetic} ({len(names)} synthetic frames) and {len(seen)} real frames of {folds[0].root} scored "
-              f"out of fold ({len(folds)} folds)")
+    source = (f"{synthetic.name} ({len(names)} synthetic frames) and {len(seen)} real frames of "
+              f"{Path(folds[0].root).name} scored out of fold ({len(folds)} folds)")
     threshold = {"value": float(candidates[best]), "chosen_on": source,
                  "metric": "mean of the F1 of cars found at BEV IoU >= 0.5 against false positives on the synthetic "
                            "split and on the pooled out-of-fold real frames, on the calibrated scale",
