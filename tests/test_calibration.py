@@ -136,7 +136,10 @@ def test_the_runtime_reports_calibrated_scores_and_thresholds(shipped_onnx, tmp_
     path = tmp_path / "calibrated.onnx"
     shutil.copy(shipped_onnx[0], path)
     points = read_points(kitti_dir / "velodyne" / "000008.bin")
+    # The identity map first (the shipped file carries its own): the graph's scores as they come.
+    write_operating_threshold(path, {"value": 0.1}, {"kind": "platt", "slope": 1.0, "offset": 0.0})
     raw = Detector(path, threads=1)
+    assert raw.post.score_threshold == pytest.approx(raw.metadata.raw_post.score_threshold, abs=1e-6)
     write_operating_threshold(path, {"value": 0.6}, {"kind": "platt", "slope": 2.0, "offset": 1.0})
     calibrated = Detector(path, threads=1)
     mapping = ScoreCalibration(2.0, 1.0)

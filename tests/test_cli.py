@@ -79,7 +79,7 @@ def test_commands_are_registered_by_their_groups_with_the_runtimes_choices():
         commands = argparse.ArgumentParser().add_subparsers()
         group.register(commands)
         groups[group.__name__.rsplit(".", 1)[1]] = sorted(commands.choices)
-    assert groups == {"model": ["accuracy", "card", "export", "info", "parity"], "detect": ["detect", "detect-batch", "eval"],
+    assert groups == {"model": ["accuracy", "calibrate", "card", "export", "info", "parity"], "detect": ["detect", "detect-batch", "eval"],
                       "serve": ["serve"], "train": ["average-weights", "bench-train", "scan-stats", "synth", "train"],
                       "bench": ["bench", "bench-ops", "bench-serve"]}
     parser = cli.build_parser()

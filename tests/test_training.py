@@ -338,12 +338,18 @@ def test_bf16_training_forward_is_finite_and_close_to_fp32(tmp_path):
 def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):
     """Stopped after one step (mid-epoch) and resumed to three, the weights equal a straight three-step run:
     the optimizer moments, the position in the epoch and each batch's augmentation are restored."""
+    write_dataset(tmp_path / "data", 8, seed=3, progress=False)
+    _assert_resumed_equals_straight(tmp_path, dict(epochs=2, batch_size=2, threads=1, precision="f32",
+                                                   gt_sampling_target=4))
+
+
+def _assert_resumed_equals_straight(tmp_path, base: dict) -> Path:
+    """Train ``tmp_path / "data"`` three steps straight, and one step then resumed to three: equal weights, bit
+    for bit. Returns the straight run's checkpoint."""
     from safetensors.torch import load_file
 
     from tadp.models.training.train import TrainConfig, train
 
-    write_dataset(tmp_path / "data", 8, seed=3, progress=False)
-    base = dict(epochs=2, batch_size=2, threads=1, precision="f32", gt_sampling_target=4)
     straight = train("tiny", tmp_path / "data", tmp_path / "straight", TrainConfig(max_steps=3, **base),
                      progress=False, log=lambda *_: None)
     train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=1, **base), progress=False,
@@ -354,6 +360,7 @@ def test_resumed_training_takes_the_steps_an_uninterrupted_run_takes(tmp_path):
     assert a.keys() == b.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    return straight
 
 
 def test_real_scans_replace_backgrounds_and_lend_their_objects(tmp_path):
@@ -363,11 +370,11 @@ def test_real_scans_replace_backgrounds_and_lend_their_objects(tmp_path):
     import hashlib
     import json
 
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import save_file
 
     from tadp.models import build_model
     from tadp.models.training.object_bank import PasteConfig
-    from tadp.models.training.train import RealScans, TrainConfig, train, training_sample
+    from tadp.models.training.train import RealScans, TrainConfig, training_sample
 
     write_dataset(tmp_path / "data", 4, seed=3, progress=False)
     write_dataset(tmp_path / "real", 3, seed=900, progress=False)  # stands in for real labelled scans
@@ -388,15 +395,7 @@ def test_real_scans_replace_backgrounds_and_lend_their_objects(tmp_path):
     pasted = training_sample(dataset[0], None, never, np.random.default_rng(0), real)
     assert pasted.frame == dataset[0].frame and len(pasted.gt_boxes) > len(dataset[0].gt_boxes)
 
-    straight = train("tiny", tmp_path / "data", tmp_path / "straight", TrainConfig(max_steps=3, **base),
-                     progress=False, log=lambda *_: None)
-    train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=1, **base), progress=False,
-          log=lambda *_: None)
-    split = train("tiny", tmp_path / "data", tmp_path / "split", TrainConfig(max_steps=3, **base), resume=True,
-                  progress=False, log=lambda *_: None)
-    a, b = load_file(str(straight)), load_file(str(split))
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    straight = _assert_resumed_equals_straight(tmp_path, base)
     state = json.loads(straight.with_suffix(".json").read_text())
     assert state["init_sha256"] == hashlib.sha256(init.read_bytes()).hexdigest()
     assert state["config"]["real_share"] == 0.5 and state["config"]["bank"]["cars"] == 2
