@@ -29,6 +29,8 @@ from tadp.core.labels import lidar_predictions_to_objects
 from tadp.core.pipeline import ScoreCalibration, postprocess
 from tadp.core.points import prepare_points
 
+from .threshold import f1_score, threshold_sweep
+
 __all__ = ["RealFold", "ScoredSplit", "score_split", "sweep", "reliability", "calibrate", "fit_score_calibration",
            "RELIABILITY_BINS"]
 
@@ -95,7 +97,7 @@ def score_split(onnx_path: str | Path, root: str | Path, frames: list[str] | Non
     post = detector.metadata.raw_post  # the graph's own scores: a file calibrated before is scored afresh
     split = ScoredSplit([], [], [], tuple(post.class_names), post.score_threshold)
     for name in names:
-        cloud, _ = prepare_points(read_points(root / "velodyne" / f"{name}.bin"), 4)
+        cloud, _ = prepare_points(read_points(root / "velodyne" / f"{name}.bin"), detector.metadata.columns)
         boxes, scores, labels = postprocess(*(np.asarray(a) for a in detector.raw(cloud)), post,
                                             score_threshold=post.score_threshold)
         split.detections.append((boxes[:, :7], scores, labels))
@@ -105,15 +107,14 @@ def score_split(onnx_path: str | Path, root: str | Path, frames: list[str] | Non
 
 
 def _counts(split: ScoredSplit, threshold: float) -> dict:
-    r = recall_summary(split.gts, split.at(threshold), split.class_names[0])
-    f1 = 2 * r["found"] / max(2 * r["found"] + r["false_positives"] + r["total"] - r["found"], 1)
-    return {"threshold": round(float(threshold), 4), "found": r["found"], "total": r["total"],
-            "false_positives": r["false_positives"], "frames": len(split.gts), "f1": round(f1, 4)}
+    return sweep(split, np.array([threshold]))[0]
 
 
 def sweep(split: ScoredSplit, candidates: np.ndarray) -> list[dict]:
-    """For each candidate threshold: found, total, false positives, frames and F1."""
-    return [_counts(split, t) for t in candidates]
+    """For each candidate threshold: found, total, false positives, frames and F1
+    (:func:`tadp.export.threshold.threshold_sweep` on the split)."""
+    rows = threshold_sweep(split.gts, split.detections, split.class_names, split.calibs, candidates)
+    return [{**r, "frames": len(split.gts), "f1": round(r["f1"], 4)} for r in rows]
 
 
 def _choose(synthetic: list[dict], real: list[dict]) -> int:
@@ -250,7 +251,7 @@ def _pool(parts: list[list[dict]]) -> list[dict]:
     pooled = []
     for rows in zip(*parts):
         found, total, fp = (sum(r[k] for r in rows) for k in ("found", "total", "false_positives"))
-        f1 = 2 * found / max(2 * found + fp + total - found, 1)
+        f1 = f1_score(found, total, fp)
         pooled.append({"threshold": rows[0]["threshold"], "found": found, "total": total, "false_positives": fp,
                        "frames": sum(r["frames"] for r in rows), "f1": round(f1, 4)})
     return pooled

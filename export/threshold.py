@@ -20,7 +20,12 @@ from tadp.core.labels import lidar_predictions_to_objects
 from tadp.core.pipeline import OPERATING_THRESHOLD_KEY, SCORE_CALIBRATION_KEY
 
 __all__ = ["choose_operating_threshold", "threshold_sweep", "write_operating_threshold",
-           "record_in_checkpoint"]
+           "record_in_checkpoint", "f1_score"]
+
+
+def f1_score(found: int, total: int, false_positives: int) -> float:
+    """F1 of ``found`` of ``total`` labelled cars against ``false_positives``."""
+    return 2 * found / max(2 * found + false_positives + total - found, 1)
 
 
 def threshold_sweep(gts: list[FrameAnnotations], detections: list[tuple], class_names, calibs: list[Calibration],
@@ -35,7 +40,7 @@ def threshold_sweep(gts: list[FrameAnnotations], detections: list[tuple], class_
             dts.append(FrameAnnotations.from_objects(lidar_predictions_to_objects(
                 boxes[keep], scores[keep], labels[keep], class_names, calib)))
         r = recall_summary(gts, dts, class_names[0])
-        f1 = 2 * r["found"] / max(2 * r["found"] + r["false_positives"] + r["total"] - r["found"], 1)
+        f1 = f1_score(r["found"], r["total"], r["false_positives"])
         rows.append({"threshold": round(float(threshold), 4), "found": r["found"], "total": r["total"],
                      "false_positives": r["false_positives"], "f1": f1})
     return rows

@@ -91,12 +91,18 @@ def _ranges(points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, :3].astype(np.float64), axis=1)
 
 
-def _nearest_per_cell(cells: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(unique cells, the smallest range in each)."""
+def _nearest_rows(cells: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+    """Index of the nearest point of each cell, cells in ascending order."""
     order = np.lexsort((ranges, cells))
     first = np.ones(len(order), bool)
     first[1:] = cells[order][1:] != cells[order][:-1]
-    return cells[order][first], ranges[order][first]
+    return order[first]
+
+
+def _nearest_per_cell(cells: np.ndarray, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique cells, the smallest range in each)."""
+    rows = _nearest_rows(cells, ranges)
+    return cells[rows], ranges[rows]
 
 
 def rescan(points: np.ndarray, shrink: float = 1.0, elevations: np.ndarray = ELEVATIONS,
@@ -126,11 +132,8 @@ def rescan(points: np.ndarray, shrink: float = 1.0, elevations: np.ndarray = ELE
         candidate = ((np.abs(azimuth - centre_azimuth) <= shrink * azimuth_step / 2)
                      & (np.abs(elevation - elevations[beam]) <= shrink * spacing / 2))
     rows = np.flatnonzero(candidate)
-    order = rows[np.lexsort((ranges[rows], cells[rows]))]
-    first = np.ones(len(order), bool)
-    first[1:] = cells[order][1:] != cells[order][:-1]
     keep = np.zeros(len(points), bool)
-    keep[order[first]] = True
+    keep[rows[_nearest_rows(cells[rows], ranges[rows])]] = True
     return keep
 
 
