@@ -112,7 +112,7 @@ card: $(ONNX)
 	$(BIN)/tadp detect $(TADP_KITTI_DIR)/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/kitti \
 	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png --labels $(TADP_KITTI_DIR)/label_2
 	$(BIN)/tadp eval --gt $(TADP_KITTI_DIR) --pred runs/card/kitti --json runs/card/kitti-eval.json
-	$(BIN)/tadp export --preset $(PRESET) --precision int8 --out $(INT8)
+	$(BIN)/tadp export --preset $(PRESET) --precision int8 $(if $(TADP_ADAPT_DIR),--calibration-real $(TADP_ADAPT_DIR)) --out $(INT8)
 	$(BIN)/tadp accuracy --onnx $(ONNX) --int8 $(INT8) --val runs/synth/val --json runs/card/accuracy.json \
 	  --markdown runs/card/accuracy.md
 	$(BIN)/tadp card --runs runs/card --onnx $(ONNX) --preset $(PRESET) --out docs/model-card.md

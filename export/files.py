@@ -32,13 +32,14 @@ def trace_points(columns: int = 4) -> np.ndarray:
 
 
 def export_file(model, out: str | Path, *, checkpoint: str | Path | None = None, source: dict | None = None,
-                precision: str = "f32", calibration_frames: int = 32, calibration_method: str = "moving-average",
-                int8_scope: str = "sparse") -> list:
+                precision: str = "f32", calibration_frames: int = 32, calibration_method: str | None = None,
+                int8_scope: str = "all", calibration_real: str | Path | None = None) -> list:
     """Write ``model`` to ``out`` and return the reports (:class:`~tadp.export.onnx_export.ExportReport`, then for
     int8 the :class:`~tadp.export.quantize.QuantizeReport`). ``checkpoint``: the weights it holds (recorded in
     the metadata; None: a fixed-seed initialisation, marked NOT TRAINED); ``source``: extra metadata (an
     OpenPCDet config's name and hash); ``precision``: ``f32``, or ``int8`` calibrated on
-    ``calibration_frames`` generated scans."""
+    ``calibration_frames`` generated scans plus, with ``calibration_real``, the real frames of that KITTI-layout
+    folder (the adaptation frames; never the test frames)."""
     from .onnx_export import export_onnx
 
     from tadp.core.precision import canonical_precision
@@ -49,12 +50,15 @@ def export_file(model, out: str | Path, *, checkpoint: str | Path | None = None,
     points = trace_points(model.config.point_features)
     if precision == "f32":
         return [export_onnx(model, out, points, checkpoint=checkpoint, source=source or {})]
-    from .quantize import calibration_clouds, calibration_record, quantize_int8
+    from .quantize import DEFAULT_METHOD, calibration_clouds, calibration_record, quantize_int8, real_calibration_clouds
 
     with tempfile.TemporaryDirectory() as scratch:
         fp32 = Path(scratch) / "fp32.onnx"
         exported = export_onnx(model, fp32, points, checkpoint=checkpoint, source=source or {})
         clouds = calibration_clouds(calibration_frames)
-        quantized = quantize_int8(fp32, out, clouds, method=calibration_method,
-                                  calibration=calibration_record(len(clouds)), scope=int8_scope)
+        real, real_ids = real_calibration_clouds(calibration_real) if calibration_real else ([], [])
+        clouds = [with_columns(c, model.config.point_features) for c in clouds + real]
+        quantized = quantize_int8(fp32, out, clouds, method=calibration_method or DEFAULT_METHOD,
+                                  calibration=calibration_record(calibration_frames, real=calibration_real,
+                                                                 real_frames=real_ids), scope=int8_scope)
     return [exported, quantized]

@@ -1,18 +1,30 @@
 """Int8 from the float32 file: static QDQ quantization of the arithmetic, the integer plumbing left exact.
 
 onnxruntime's quantizer inserts standard ``QuantizeLinear`` / ``DequantizeLinear`` pairs around the operators
-that do the arithmetic (Conv, ConvTranspose, MatMul: the dense 2-D network and the sparse gather-GEMMs), with
-per-channel symmetric int8 weights and int8 activations whose ranges come from calibration frames. Everything
-else (the voxelizer, the index maps, top-K decoding: integer and indexing ops) keeps its dtype, so the sites,
-neighbours and anchors of the int8 file are exactly those of the float32 file. onnxruntime and OpenVINO both read
-the result; it stays one standard-operator file, its metadata saying precision and calibration set.
+that do the arithmetic (Conv, ConvTranspose, MatMul: the dense 2-D network and the sparse gather-GEMMs): int8
+per-channel symmetric weights, uint8 activations whose ranges come from calibration frames. Everything else (the
+voxelizer, the index maps, top-K decoding: integer and indexing ops) keeps its dtype, so the sites, neighbours
+and anchors of the int8 file are exactly those of the float32 file. onnxruntime and OpenVINO both read the
+result; it stays one standard-operator file, its metadata saying precision, calibration method and data.
 
-Calibration uses generated scans (``tadp synth`` seeds far from the training and validation seeds): the real
-KITTI frames are the test set and never tune anything.
+Why uint8 activations: onnxruntime's x86 optimiser fuses DQ -> Conv -> Q into its integer ``QLinearConv`` for
+uint8 activations (69 of 73 convolutions of the shipped file) but for 24 of 73 with int8 activations, the other
+49 running as float convolutions between a dequantize and a quantize, slower than the float32 file.
+
+Why 7-bit weights (``[-64, 63]``): CPUs without VNNI multiply uint8 by int8 with ``vpmaddubsw``, which adds pairs
+of products in int16 and saturates for full-range weights (255 * 127 * 2 > 32,767): measured, every output of a
+full-range ``MatMulInteger`` wrong there (the worst by 26 % of the largest sum). With 7-bit weights the pairs
+fit, so the file computes the same integers on every CPU (``bench.peak.int8_gemm_session``'s test).
+
+Calibration uses generated scans (seeds of their own, far from the training and validation seeds) and, where
+given, the real adaptation frames, all cropped to the camera's field of view as the model sees them in training;
+never the real test frames.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import tempfile
 from dataclasses import dataclass
@@ -26,17 +38,24 @@ from tadp.core.precision import canonical_precision
 
 from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
-__all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "QUANTIZED_OPS", "SCOPES", "calibration_record", "QuantizeReport", "calibration_clouds", "float_kept_nodes",
-           "quantize_int8"]
+__all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "DEFAULT_METHOD", "MAX_SPREAD", "QUANTIZED_OPS", "SCOPES",
+           "QuantizeReport", "activation_ranges", "calibration_clouds", "calibration_record", "float_kept_nodes",
+           "quantize_int8", "range_spread", "real_calibration_clouds"]
 
 CALIBRATION_SEED = 500_000  # training uses seeds 0.., validation 100000..; calibration its own range
 QUANTIZED_OPS = ("Conv", "ConvTranspose", "MatMul")
-# What int8 covers: "sparse", the sparse backbone's gather-GEMMs (MatMul), whose activations stay within a few
-# hundred; "all", the dense 2-D network too. The shipped checkpoint's neck and head reach +-175,000 on some frames
-# against +-20 on others (p99.9 up to 12,000), which one per-tensor int8 scale cannot hold: measured 1 of 1,722
-# validation boxes kept with "all", 127 of 128 with "sparse".
-SCOPES = {"sparse": ("MatMul",), "all": QUANTIZED_OPS}
-CALIBRATION_METHODS = ("moving-average", "minmax")
+# What int8 covers: "all", every Conv, ConvTranspose and MatMul but the float-kept ones (float_kept_nodes);
+# "sparse", the sparse backbone's gather-GEMMs only.
+SCOPES = {"all": QUANTIZED_OPS, "sparse": ("MatMul",)}
+# Activation ranges over the calibration frames: "minmax", the extremes of all of them; "moving-average", the
+# mean of each frame's extremes; "percentile", the 99.999th percentile of |x| pooled over the frames; "entropy",
+# the clipping that keeps the int8 histogram closest (KL divergence) to the float one.
+CALIBRATION_METHODS = ("minmax", "moving-average", "percentile", "entropy")
+DEFAULT_METHOD = "entropy"  # the most accurate of the four on the shipped model (docs/runtimes.md)
+# A node stays float when its input's loudness varies over the calibration frames by more than this factor
+# (range_spread): one per-tensor scale fitted to the loud frames then leaves the quiet ones under 3.5 bits of 8.
+# Measured on the shipped model: TFRA's inputs vary 1.0-12x, MSFA's and the head's 39-3,600x.
+MAX_SPREAD = 25.0
 
 
 @dataclass
@@ -65,10 +84,32 @@ def calibration_clouds(frames: int = 32, seed: int = CALIBRATION_SEED) -> list[n
     return [c[fov_mask(c, KITTI_CALIBRATION)] for c in clouds]
 
 
-def calibration_record(frames: int, seed: int = CALIBRATION_SEED) -> dict:
-    """What the metadata says about :func:`calibration_clouds` ``(frames, seed)``."""
-    return {"source": "tadp synth, camera field of view (generated scans; never the real test frames)",
-            "seeds": [seed, seed + frames - 1], "frames": frames}
+def real_calibration_clouds(root: str | Path) -> tuple[list[np.ndarray], list[str]]:
+    """The velodyne frames of the KITTI-layout folder ``root`` (``velodyne/``, ``calib/``), each cropped to its
+    own camera's field of view: ``(clouds, frame ids)``."""
+    from tadp.core.kitti import Calibration, fov_mask, read_points
+
+    root = Path(root)
+    ids = sorted(p.stem for p in (root / "velodyne").glob("*.bin"))
+    if not ids:
+        raise ValueError(f"{root}: no velodyne/*.bin frames to calibrate on")
+    clouds = []
+    for frame in ids:
+        points = read_points(root / "velodyne" / f"{frame}.bin")
+        clouds.append(points[fov_mask(points, Calibration.from_file(root / "calib" / f"{frame}.txt"))])
+    return clouds, ids
+
+
+def calibration_record(frames: int, seed: int = CALIBRATION_SEED, real: str | Path | None = None,
+                       real_frames: list[str] | None = None) -> dict:
+    """What the metadata says about :func:`calibration_clouds` ``(frames, seed)`` and the real frames."""
+    record = {"source": "tadp synth, camera field of view (generated scans; never the real test frames)",
+              "seeds": [seed, seed + frames - 1], "frames": frames}
+    if real is not None:
+        record.update({"source": record["source"] + " + real adaptation frames, camera field of view",
+                       "real": {"dir": Path(real).name, "frames": list(real_frames or [])},
+                       "frames": frames + len(real_frames or [])})
+    return record
 
 
 class _Frames:
@@ -85,12 +126,81 @@ class _Frames:
         pass
 
 
-def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = True) -> list[str]:
+def activation_ranges(fp32_path: str | Path, clouds: list[np.ndarray], method: str = DEFAULT_METHOD,
+                      operators=QUANTIZED_OPS) -> tuple[dict[str, tuple[float, float]], dict[str, list[float]]]:
+    """Calibrate the inputs and outputs of ``operators`` over ``clouds`` with onnxruntime's calibrators, one frame
+    per pass (a point-cloud graph's tensors change shape from frame to frame, which its histogram calibrators
+    cannot stack). Returns ``(ranges {tensor: (rmin, rmax)}, frame_maxima {tensor: [largest |x| per frame]})``."""
+    from onnxruntime.quantization import CalibrationMethod, create_calibrator
+
+    if method not in CALIBRATION_METHODS:
+        raise ValueError(f"calibration method must be one of {CALIBRATION_METHODS}, got {method!r}")
+    histogram = {"percentile": CalibrationMethod.Percentile, "entropy": CalibrationMethod.Entropy}
+    # onnxruntime's histogram calibrators print their progress to stdout, which is the CLI's.
+    with tempfile.TemporaryDirectory() as scratch, contextlib.redirect_stdout(io.StringIO()):
+        calibrator = create_calibrator(str(fp32_path), list(operators), str(Path(scratch) / "augmented.onnx"),
+                                       calibrate_method=histogram.get(method, CalibrationMethod.MinMax),
+                                       extra_options={"symmetric": False} if method == "entropy" else {})
+        calibrator.set_execution_providers(["CPUExecutionProvider"])
+        extremes: dict[str, list[tuple[float, float]]] = {}
+        for cloud in clouds:
+            if method in histogram:
+                _collect_histograms(calibrator, cloud)
+                continue
+            calibrator.collect_data(_Frames([cloud]))
+            for name, data in calibrator.compute_data().data.items():  # this frame's (min, max)
+                low, high = float(np.min(data.range_value[0])), float(np.max(data.range_value[1]))
+                extremes.setdefault(name, []).append((low, high))
+            calibrator.calibrate_tensors_range = None
+        if method in histogram:
+            ranges = {name: (float(np.min(data.range_value[0])), float(np.max(data.range_value[1])))
+                      for name, data in calibrator.compute_data().data.items()}
+            extremes = {name: [(float(np.min(h[2])), float(np.max(h[3])))] for name, h in
+                        calibrator.collector.histogram_dict.items()}
+    if method == "minmax":
+        ranges = {n: (min(lo for lo, _ in v), max(hi for _, hi in v)) for n, v in extremes.items()}
+    elif method == "moving-average":
+        ranges = {n: (float(np.mean([lo for lo, _ in v])), float(np.mean([hi for _, hi in v])))
+                  for n, v in extremes.items()}
+    maxima = {n: [max(abs(lo), abs(hi)) for lo, hi in v] for n, v in extremes.items()}
+    return ranges, maxima
+
+
+def _collect_histograms(calibrator, cloud: np.ndarray) -> None:
+    """One frame into an onnxruntime histogram calibrator, its empty tensors left out (a quiet frame can leave a
+    sparse level or the top-K sampling empty, which its collector cannot reduce)."""
+    from onnxruntime.quantization.calibrate import HistogramCollector
+
+    names = [output.name for output in calibrator.infer_session.get_outputs()]
+    values = calibrator.infer_session.run(None, {"points": np.ascontiguousarray(cloud, dtype=np.float32)})
+    frame = {name: [value] for name, value in zip(names, values)
+             if name in calibrator.tensors_to_calibrate and value.size}
+    if calibrator.collector is None:
+        calibrator.collector = HistogramCollector(
+            method=calibrator.method, symmetric=calibrator.symmetric, num_bins=calibrator.num_bins,
+            num_quantized_bins=calibrator.num_quantized_bins, percentile=calibrator.percentile,
+            scenario=calibrator.scenario)
+    calibrator.collector.collect(frame)
+
+
+def range_spread(frame_maxima: list[float]) -> float:
+    """How far a tensor's loudness varies over the frames: the 90th over the 10th percentile of its nonzero
+    per-frame ``max |x|`` (1 for a tensor that is zero or seen once). Percentiles, not the extremes, so that one
+    empty-looking frame more or less does not move it."""
+    nonzero = np.array([m for m in frame_maxima if m > 0])
+    return float(np.quantile(nonzero, 0.9) / np.quantile(nonzero, 0.1)) if len(nonzero) > 1 else 1.0
+
+
+def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = True,
+                     frame_maxima: dict[str, list[float]] | None = None, max_spread: float = MAX_SPREAD) -> list[str]:
     """Arithmetic nodes left in float32: with ``first``, those that read the raw point features (the first
     sparse convolution: metric coordinates over 70 m and a reflectance in [0, 1] share one int8 scale, 0.55 m
     a step); with ``last``, those whose output reaches no further arithmetic (the head's output convolutions:
     scores, residuals and direction logits, where an int8 step moves a box or flips a score over the
-    threshold)."""
+    threshold); with ``frame_maxima`` (:func:`activation_ranges`), those whose input's ``max |x|`` varies over
+    the calibration frames by more than ``max_spread`` (:func:`range_spread`). In the shipped model that is
+    MSFA's scale mapping and the head behind it: ``P(x_n) * B(C(x_m))`` multiplies two activations, so its range
+    goes with the square of the scene's, +-4 on a quiet frame and +-25,000 on a busy one."""
     consumers: dict[str, list] = {}
     for node in model.graph.node:
         for name in node.input:
@@ -120,19 +230,20 @@ def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = Tr
         kept += [n.name for n in arithmetic[:1]]
     if last:
         kept += [n.name for n in arithmetic if not reaches_arithmetic(n) and n.name not in kept]
+    if frame_maxima is not None:
+        kept += [n.name for n in arithmetic if n.name not in kept
+                 and range_spread(frame_maxima.get(n.input[0], [])) > max_spread]
     return kept
 
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.ndarray] | None = None, *,
-                  method: str = "moving-average", calibration: dict | None = None, keep_first: bool = True,
-                  keep_last: bool = True, scope: str = "sparse") -> QuantizeReport:
+                  method: str = DEFAULT_METHOD, calibration: dict | None = None, keep_first: bool = True,
+                  keep_last: bool = True, scope: str = "all", max_spread: float = MAX_SPREAD) -> QuantizeReport:
     """Quantize the ``tadp export`` file ``fp32_path`` to ``out_path``.
 
-    ``clouds``: calibration inputs (default: :func:`calibration_clouds`); ``method``: activation ranges from
-    ``moving-average`` min / max over the calibration frames (an outlier frame moves them by 1 %) or the plain
-    ``minmax`` over all of them (onnxruntime's histogram methods need equal shapes across frames, which a
-    point-cloud graph never has); ``calibration``: what to record about the clouds in the metadata;
-    ``keep_first`` / ``keep_last``: see :func:`float_kept_nodes`; ``scope``: see :data:`SCOPES`.
+    ``clouds``: calibration inputs (default: :func:`calibration_clouds`); ``method``: one of
+    :data:`CALIBRATION_METHODS`; ``calibration``: what to record about the clouds in the metadata;
+    ``keep_first`` / ``keep_last`` / ``max_spread``: see :func:`float_kept_nodes`; ``scope``: see :data:`SCOPES`.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -143,22 +254,31 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     if scope not in SCOPES:
         raise ValueError(f"int8 scope must be one of {sorted(SCOPES)}, got {scope!r}")
     operators = SCOPES[scope]
-    if method not in CALIBRATION_METHODS:
-        raise ValueError(f"calibration method must be one of {CALIBRATION_METHODS}, got {method!r}")
-    averaging = {"CalibMovingAverage": True, "CalibMovingAverageConstant": 0.01} if method == "moving-average" else {}
     source = onnx.load(str(fp32_path))
     props = {p.key: p.value for p in source.metadata_props}
     if canonical_precision(props.get("tadp.precision", "f32")) != "f32":
         raise ExportError(f"{fp32_path} is already {props['tadp.precision']}; quantize the float32 export")
-    kept = float_kept_nodes(source, keep_first, keep_last)
+    ranges, maxima = activation_ranges(fp32_path, clouds, method)
+    if method not in ("minmax", "moving-average"):  # the spread rule reads each frame's extremes
+        maxima = activation_ranges(fp32_path, clouds, "minmax")[1]
+    kept = float_kept_nodes(source, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
+    movement = _movement_into(source, [n for n in source.graph.node if n.op_type in operators and n.name not in kept])
+    overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
+                 for name, (lo, hi) in ranges.items()}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as scratch:
         staged = Path(scratch) / "int8.onnx"
+        # The ranges come from activation_ranges (overrides); the quantizer's own pass over one frame only
+        # lists the tensors.
         quantize_static(
-            str(fp32_path), str(staged), _Frames(clouds), quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=list(operators), per_channel=True, activation_type=QuantType.QInt8,
-            weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=kept,
-            extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1}, **averaging},
+            str(fp32_path), str(staged), _Frames(clouds[:1]), quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=list(operators) + sorted({n.op_type for n in movement}),
+            nodes_to_quantize=[n.name for n in source.graph.node if n.op_type in operators and n.name not in kept]
+            + [n.name for n in movement], per_channel=True, reduce_range=True,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
+            nodes_to_exclude=kept,
+            extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
+                           "TensorQuantOverrides": overrides},
         )
         model = onnx.load(str(staged))
     domains = {node.domain for node in model.graph.node}
@@ -167,15 +287,43 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     quantized = _quantized_consumers(model)
     if not quantized:
         raise ExportError("quantization changed no operator (no Conv, ConvTranspose or MatMul with a float input)")
-    record = {**(calibration or {"frames": len(clouds)}), "method": method, "activations": "int8 per-tensor",
-              "weights": "int8 per-channel symmetric", "scope": scope, "operators": list(operators),
-              "float32_nodes": kept}
+    record = {**(calibration or {"frames": len(clouds)}), "method": method, "activations": "uint8 per-tensor",
+              "weights": "int8 per-channel symmetric, 7-bit", "scope": scope, "operators": list(operators),
+              "max_spread": max_spread, "float32_nodes": kept}
     props.update({"tadp.precision": "int8", "tadp.calibration": json.dumps(record),
                   "tadp.float32_sha256": file_sha256(fp32_path)})
     model.producer_name = source.producer_name
     model.producer_version = source.producer_version
     save_checked(model, out_path, props)
     return QuantizeReport(out_path, out_path.stat().st_size, quantized, props, kept)
+
+
+# Data movement that onnxruntime runs on uint8 between a dequantize and a quantize of the same scale: quantized,
+# the sparse convolutions' gathers move a quarter of the bytes and quantize N x C features instead of N x 27 x C.
+_MOVEMENT_OPS = ("Gather", "Reshape", "Concat")
+
+
+def _movement_into(model: onnx.ModelProto, quantized: list) -> list:
+    """The chains of :data:`_MOVEMENT_OPS` nodes whose float output only feeds ``quantized`` nodes' activation
+    (input 0) or further such chains: the sparse convolutions' ``Concat (zero row) -> Gather -> Reshape``."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    consumers: dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    chosen: dict[str, onnx.NodeProto] = {}
+    frontier = [node.input[0] for node in quantized]
+    targets = {id(node) for node in quantized}
+    while frontier:
+        node = producer.get(frontier.pop())
+        if node is None or node.op_type not in _MOVEMENT_OPS or node.name in chosen:
+            continue
+        users = consumers.get(node.output[0], [])
+        if all(id(u) in targets or u.name in chosen for u in users) and users:
+            chosen[node.name] = node
+            targets.add(id(node))
+            frontier.append(node.input[0])
+    return list(chosen.values())
 
 
 def _quantized_consumers(model: onnx.ModelProto) -> dict[str, int]:

@@ -87,6 +87,13 @@ def test_commands_are_registered_by_their_groups_with_the_runtimes_choices():
         args = parser.parse_args(argv)
         assert args.runtime in (None, "onnxruntime") and args.precision in (None, "f32")
     assert parser.parse_args(["info"]).preset == parser.parse_args(["export"]).preset == common.DEFAULT_PRESET
+    # The int8 choices are the quantizer's own, spelled in the parser so that it needs no onnx import.
+    from tadp.cli.model import INT8_CALIBRATION_METHODS
+    from tadp.export.quantize import CALIBRATION_METHODS, DEFAULT_METHOD, SCOPES
+
+    export = parser.parse_args(["export"])
+    assert INT8_CALIBRATION_METHODS == CALIBRATION_METHODS and export.calibration_method == DEFAULT_METHOD
+    assert export.int8_scope == "all" and export.int8_scope in SCOPES
 
 
 def test_one_box_schema_in_python_cli_batch_and_http(shipped_onnx, kitti_dir, tmp_path):

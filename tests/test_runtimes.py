@@ -24,27 +24,29 @@ needs_bf16_units = pytest.mark.skipif(
            "refused here, which test_openvino_bf16_is_refused_without_bf16_units checks")
 
 
-def _quantized(shipped_onnx, tmp_path_factory, scope):
-    from tadp.export.quantize import calibration_clouds, quantize_int8
+def _quantized(shipped_onnx, tmp_path_factory, scope, real=None):
+    from tadp.export.quantize import calibration_clouds, calibration_record, quantize_int8, real_calibration_clouds
 
     path, _ = shipped_onnx
     out = tmp_path_factory.mktemp("int8") / f"tadp_lite_kitti_car.int8-{scope}.onnx"
-    report = quantize_int8(path, out, calibration_clouds(6), calibration={"source": "test", "frames": 6},
-                           scope=scope)
+    clouds, ids = real_calibration_clouds(real) if real else ([], [])
+    report = quantize_int8(path, out, calibration_clouds(6) + clouds,
+                           calibration=calibration_record(6, real=real, real_frames=ids), scope=scope)
     assert report.float32_nodes  # the first sparse convolution and the head outputs stay float32
     return out, report
 
 
 @pytest.fixture(scope="session")
-def shipped_int8(shipped_onnx, tmp_path_factory):
-    """The default scope: the sparse gather-GEMMs in int8."""
-    return _quantized(shipped_onnx, tmp_path_factory, "sparse")
+def shipped_int8(shipped_onnx, tmp_path_factory, adapt_dir):
+    """The default int8 file: every Conv, ConvTranspose and MatMul but the float-kept ones, calibrated (entropy)
+    on generated scans and the real adaptation frames."""
+    return _quantized(shipped_onnx, tmp_path_factory, "all", adapt_dir)
 
 
 @pytest.fixture(scope="session")
-def shipped_int8_all(shipped_onnx, tmp_path_factory):
-    """Every Conv, ConvTranspose and MatMul in int8."""
-    return _quantized(shipped_onnx, tmp_path_factory, "all")
+def shipped_int8_sparse(shipped_onnx, tmp_path_factory):
+    """The sparse gather-GEMMs only in int8."""
+    return _quantized(shipped_onnx, tmp_path_factory, "sparse")
 
 
 def _frames(kitti_dir):
@@ -203,27 +205,35 @@ def test_openvino_bf16_keeps_the_voxelizer_f32(shipped_onnx):
     assert not [name for name, precision in ran.items() if precision == "bf16"]
 
 
-def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, shipped_int8_all, shipped_int8):
+def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, shipped_int8, shipped_int8_sparse):
     fp32_path, _ = shipped_onnx
-    path, report = shipped_int8_all
+    path, report = shipped_int8
     model, fp32 = onnx.load(str(path)), onnx.load(str(fp32_path))
     assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}
     props = {p.key: p.value for p in model.metadata_props}
     assert props["tadp.precision"] == "int8"
     calibration = json.loads(props["tadp.calibration"])
-    assert calibration["frames"] == 6 and calibration["weights"] == "int8 per-channel symmetric"
+    assert calibration["frames"] == 10 and calibration["real"]["frames"] == ["000076", "000134", "000142", "000217"]
+    assert calibration["method"] == "entropy" and calibration["activations"] == "uint8 per-tensor"
+    assert calibration["weights"] == "int8 per-channel symmetric, 7-bit"
     # Every Conv and ConvTranspose and every MatMul with a weight initializer now reads dequantized inputs, but
-    # for those kept in float32: the first (raw point features in) and those no arithmetic follows (head outputs).
+    # for those kept in float32: the first (raw point features in), those no arithmetic follows (head outputs),
+    # and those whose input range spreads too far over the frames (MSFA's scale mapping and the head behind it).
     initializers = {i.name for i in fp32.graph.initializer}
     weighted = [n for n in fp32.graph.node if n.op_type in ("Conv", "ConvTranspose")
                 or (n.op_type == "MatMul" and any(x in initializers for x in n.input))]
     kept = set(report.float32_nodes)
-    assert weighted[0].name in kept and json.loads(props["tadp.calibration"])["float32_nodes"] == report.float32_nodes
+    assert weighted[0].name in kept and calibration["float32_nodes"] == report.float32_nodes
     head_outputs = {n.name for n in fp32.graph.node if n.name.startswith("node_conv2d")} & kept
     assert len(head_outputs) >= 4  # classes, residuals, directions, IoU
     assert report.quantized_nodes == dict(collections.Counter(n.op_type for n in weighted if n.name not in kept))
-    # The default scope quantizes the sparse gather-GEMMs only.
-    sparse = shipped_int8[1]
+    # The sparse backbone (its 11 gather-GEMMs after the first) and TFRA are int8; MSFA's scale mappings are not.
+    assert report.quantized_nodes["MatMul"] == 11 and report.quantized_nodes["ConvTranspose"] == 4
+    convs = [n for n in weighted if n.op_type == "Conv"]
+    assert sum(n.name not in kept for n in convs[:46]) >= 44  # TFRA to its unify convolutions, but a few
+    assert all(n.name in kept for n in convs[48:54])  # MSFA's six scale mappings, each reading a product
+    # The sparse scope quantizes the gather-GEMMs only.
+    sparse = shipped_int8_sparse[1]
     assert sparse.quantized_nodes == {"MatMul": sum(1 for n in weighted if n.op_type == "MatMul"
                                                     and n.name not in set(sparse.float32_nodes))}
     assert json.loads(sparse.metadata["tadp.calibration"])["scope"] == "sparse"
@@ -233,18 +243,32 @@ def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, ship
     assert ops == collections.Counter(n.op_type for n in fp32.graph.node)
     # Its metadata otherwise is the float32 file's, and the runtime reads it.
     detector = Detector(path, threads=2)
-    assert detector.metadata.precision == "int8" and detector.metadata.calibration["frames"] == 6
+    assert detector.metadata.precision == "int8" and detector.metadata.calibration["frames"] == 10
     assert Detector(fp32_path).metadata.precision == "f32"
 
 
 def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):
+    """The issue's accuracy gate on the real frames: every float32 box the graph scores 0.3 or more is found by
+    the int8 file at BEV IoU >= 0.7, and the int8 file adds none at that score."""
+    from tadp.core.pipeline import ScoreCalibration
+
     fp32_path, _ = shipped_onnx
     path, _ = shipped_int8
     clouds = _frames(kitti_dir)
     reference = _detections(Detector(fp32_path, threads=2), clouds)
     int8 = _detections(Detector(path, threads=2), clouds)
-    matched, total = matched_share(reference, int8)
-    assert total >= 10 and matched / total >= 0.6, (matched, total)  # measured 12 of 17 (6 calibration scans)
+    recorded = Detector(fp32_path).metadata.score_calibration
+    sure = float(ScoreCalibration(recorded["slope"], recorded["offset"])(np.array([0.3]))[0])
+    kept = total = added = 0
+    for (rb, rs, _), (ib, is_, _) in zip(reference, int8):
+        total += int((rs >= sure).sum())
+        if len(rb) and len(ib):
+            iou = bev_iou(rb, ib)
+            kept += int(((iou.max(1) >= 0.7) & (rs >= sure)).sum())
+            added += int(((iou.max(0) < 0.5) & (is_ >= sure)).sum())
+        else:
+            added += int((is_ >= sure).sum())
+    assert total >= 5 and (kept, added) == (total, 0), (kept, total, added)
     # The voxelizer is outside the quantized arithmetic: an empty cloud stays empty.
     assert len(Detector(path, threads=2).detect(np.zeros((0, 4), np.float32)).array) == 0
 
@@ -260,12 +284,12 @@ def test_int8_file_runs_on_openvino(shipped_int8, kitti_dir):
 
 
 @needs_openvino
-def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8_all, kitti_dir):
+def test_int8_all_file_in_openvino_bf16_runs_or_says_why(shipped_int8, kitti_dir):
     """``--int8-scope all`` under OpenVINO bf16: where the CPU plugin compiles it (AVX-512 BF16 without AMX), it
     runs; on a Xeon with AMX it cannot (OpenVINO 2026.4: "No suitable implementations"), and then the error is a
     typed ValueError that names the file, the precision and the way out, not OpenVINO's bare RuntimeError. A CPU
     without bf16 units refuses bf16 for every file (the test above)."""
-    path, _ = shipped_int8_all
+    path, _ = shipped_int8
     points = load_frame(kitti_dir, "000008")
     f32 = Detector(path, threads=2, runtime="openvino", precision="f32").detect(points)  # compiles and runs
     assert np.isfinite(f32.scores).all() and np.isfinite(f32.array).all()

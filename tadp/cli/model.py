@@ -31,7 +31,7 @@ def _export(args: argparse.Namespace) -> int:
     out = args.out or f"artifacts/{name}{suffix}"
     reports = export_file(model, out, checkpoint=checkpoint, source=source, precision=args.precision,
                           calibration_frames=args.calibration_frames, calibration_method=args.calibration_method,
-                          int8_scope=args.int8_scope)
+                          int8_scope=args.int8_scope, calibration_real=args.calibration_real)
     for report in reports:
         print(report.summary())
     if args.precision == "f32":
@@ -39,6 +39,10 @@ def _export(args: argparse.Namespace) -> int:
     _operating_threshold(out, args.choose_threshold_on,
                          checkpoint if args.record_in_checkpoint and args.precision == "f32" else None)
     return 0
+
+
+# export.quantize's CALIBRATION_METHODS, spelled here so that the parser needs no onnx import (test_cli checks).
+INT8_CALIBRATION_METHODS = ("minmax", "moving-average", "percentile", "entropy")
 
 
 def _operating_threshold(path: str, split: str | None, checkpoint=None) -> None:
@@ -213,16 +217,20 @@ def register(commands) -> None:
                         help="int8: static QDQ quantization of Conv / ConvTranspose / MatMul, calibrated on "
                              "generated scans; the integer plumbing stays exact")
     export.add_argument("--calibration-frames", type=int, default=32, help="int8: generated calibration scans")
-    export.add_argument("--int8-scope", choices=("sparse", "all"), default="sparse",
-                        help="int8: the sparse gather-GEMMs only (default), or the dense 2-D network too (see "
-                             "docs/runtimes.md: the shipped checkpoint's activation ranges defeat per-tensor int8 there)")
+    export.add_argument("--int8-scope", choices=("all", "sparse"), default="all",
+                        help="int8: every Conv / ConvTranspose / MatMul but the float-kept ones (default; see "
+                             "docs/runtimes.md), or the sparse gather-GEMMs only")
+    export.add_argument("--calibration-real", default=None, metavar="DIR",
+                        help="int8: real frames (KITTI layout: velodyne/, calib/) added to the calibration scans, "
+                             "cropped to the camera view: the adaptation frames, never the test frames")
     export.add_argument("--choose-threshold-on", default=None, metavar="DIR",
                         help="a held-out split (KITTI format; the synthetic validation frames, never the test "
                              "frames): the F1-best score threshold is recorded as the file's operating threshold")
     export.add_argument("--record-in-checkpoint", action="store_true",
                         help="with --choose-threshold-on: also record it in the .safetensors checkpoint")
-    export.add_argument("--calibration-method", choices=("moving-average", "minmax"), default="moving-average",
-                        help="int8: activation ranges by moving-average or plain min / max over the frames")
+    export.add_argument("--calibration-method", choices=INT8_CALIBRATION_METHODS, default="entropy",
+                        help="int8: how activation ranges come from the frames (default entropy: the "
+                             "most accurate of the four, measured; docs/runtimes.md)")
     export.set_defaults(run=_export)
 
     calibration = commands.add_parser(
