@@ -93,6 +93,27 @@ def _runtimes(report: dict) -> list[str]:
         lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
     for combo, why in report.get("runtimes_unavailable", {}).items():
         lines += ["", f"Not timed, `{combo}`: {why}"]
+    return lines + _arithmetic_rates(report, combos, clouds)
+
+
+def _arithmetic_rates(report: dict, combos: dict, clouds: list[str]) -> list[str]:
+    """Each combination's executed arithmetic rate end to end (the model's GFLOP over the graph's time, so every
+    non-arithmetic node counts against it) and the share of its own precision's measured peak: the fp32 GEMM peak
+    for the float32 file at f32, the int8 GEMM peak for the int8 file (its arithmetic runs in int8 at either
+    OpenVINO precision); bf16 has no measured peak here."""
+    peaks = {"f32": report.get("gemm_peak_gflops"), "int8": report.get("int8_gemm_peak_gops")}
+    lines = ["", "Executed arithmetic rate, graph end to end (GOP/s; share of the peak of the precision that runs "
+                 "the arithmetic):", "", "| cloud | GFLOP | " + " | ".join(combos) + " |",
+             "|---|---|" + "---|" * len(combos)]
+    for cloud in clouds:
+        gflop = sum(report["clouds"].get(cloud, {}).get("gflop", {}).values())
+        cells = []
+        for combo, ms in combos.items():
+            file, _, precision = combo.split()
+            rate = gflop / (ms[cloud] / 1e3)
+            peak = peaks["int8"] if file == "int8" else (peaks["f32"] if precision == "f32" else None)
+            cells.append(f"{rate:.0f}" + (f" ({100 * rate / peak:.0f}%)" if peak else ""))
+        lines.append(f"| {cloud} | {gflop:.1f} | " + " | ".join(cells) + " |")
     return lines
 
 

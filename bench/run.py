@@ -87,10 +87,13 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
         export_onnx(model, production, frame_points, checkpoint=checkpoint, unsimplified_copy=profiling)
         files = {"f32": production}
         if runtimes:
-            from tadp.export.quantize import calibration_clouds, quantize_int8
+            from tadp.export.quantize import calibration_clouds, quantize_int8, real_calibration_clouds
 
+            # The int8 file as make card exports it: generated scans plus the adaptation frames where present.
+            adapt = os.environ.get("TADP_ADAPT_DIR")
+            real = real_calibration_clouds(adapt)[0] if adapt and not quick else []
             files["int8"] = str(Path(tmp) / "model.int8.onnx")
-            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16), scope="all")
+            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16) + real)
         onnx_times = _runtime_timings(report, files, profiling, clouds, frames, threads, repeat, runtimes)
         report["clouds"] = {name: _cloud_row(model, points, onnx_times, name, name in frames, repeat)
                             for name, points in clouds.items()}

@@ -238,7 +238,8 @@ def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = Tr
 
 def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.ndarray] | None = None, *,
                   method: str = DEFAULT_METHOD, calibration: dict | None = None, keep_first: bool = True,
-                  keep_last: bool = True, scope: str = "all", max_spread: float = MAX_SPREAD) -> QuantizeReport:
+                  keep_last: bool = True, scope: str = "all", max_spread: float = MAX_SPREAD,
+                  elementwise: bool = True) -> QuantizeReport:
     """Quantize the ``tadp export`` file ``fp32_path`` to ``out_path``.
 
     ``clouds``: calibration inputs (default: :func:`calibration_clouds`); ``method``: one of
@@ -263,6 +264,9 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
         maxima = activation_ranges(fp32_path, clouds, "minmax")[1]
     kept = float_kept_nodes(source, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
     movement = _movement_into(source, [n for n in source.graph.node if n.op_type in operators and n.name not in kept])
+    if elementwise:
+        movement += _elementwise_region(source, {n.name for n in source.graph.node if n.op_type in operators
+                                                 and n.name not in kept} | {n.name for n in movement})
     overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
                  for name, (lo, hi) in ranges.items()}
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -324,6 +328,36 @@ def _movement_into(model: onnx.ModelProto, quantized: list) -> list:
             targets.add(id(node))
             frontier.append(node.input[0])
     return list(chosen.values())
+
+
+# Element-wise operators that onnxruntime runs on uint8 (QLinearAdd, QLinearMul, QLinearConcat, QLinearSigmoid,
+# uint8 Resize) when they sit between quantized convolutions: quantized, the chain stays in uint8 and NHWC instead
+# of dequantizing, transposing back to NCHW and quantizing again. Not AveragePool: onnxruntime's
+# QLinearAveragePool took 91 ms of the paper preset's 360 where the float pooling takes a few.
+_ELEMENTWISE_OPS = ("Add", "Mul", "Concat", "Resize", "Sigmoid")
+# Passed through but not quantized themselves (the quantizer would drop them into the range of the Q after them;
+# onnxruntime fuses a Relu between a convolution and its Q at load time anyway, and the file keeps its operators).
+_TRANSPARENT_OPS = ("Relu",)
+
+
+def _elementwise_region(model: onnx.ModelProto, quantized: set[str]) -> list:
+    """The :data:`_ELEMENTWISE_OPS` nodes every float input of which comes from a ``quantized`` node or from such
+    a node before it (in topological order), constants aside: TFRA's residual sums and self-calibration gates.
+    A node reading a float-kept one (MSFA's product of two activations) is not among them."""
+    constants = {i.name for i in model.graph.initializer}
+    producer = {out: node for node in model.graph.node for out in node.output}
+    constants |= {out for node in model.graph.node if node.op_type == "Constant" for out in node.output}
+    inside = set(quantized)
+    region = []
+    for node in model.graph.node:
+        if node.op_type not in _ELEMENTWISE_OPS + _TRANSPARENT_OPS:
+            continue
+        sources = [producer.get(name) for name in node.input if name and name not in constants]
+        if sources and all(src is not None and src.name in inside for src in sources):
+            inside.add(node.name)
+            if node.op_type in _ELEMENTWISE_OPS:
+                region.append(node)
+    return region
 
 
 def _quantized_consumers(model: onnx.ModelProto) -> dict[str, int]:

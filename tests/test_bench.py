@@ -80,6 +80,11 @@ def test_quick_benchmark(kitti_dir):
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "GFLOP/s on real pairs" in table and "onnxruntime ms (stage alone)" in table
     assert "int8 onnxruntime f32" in table and all(f"Not timed, `{c}`" in table for c in unavailable)
+    # Each combination's arithmetic rate against its own precision's peak: the int8 file's against the int8 peak.
+    gflop = sum(row["gflop"].values())
+    rate = gflop / (report["runtimes"]["int8 onnxruntime f32"]["KITTI 000008"] / 1e3)
+    assert "Executed arithmetic rate" in table
+    assert f"{rate:.0f} ({100 * rate / report['int8_gemm_peak_gops']:.0f}%)" in table
     assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
 
 

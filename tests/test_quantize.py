@@ -117,3 +117,26 @@ def test_movement_into_a_quantized_matmul(tmp_path):
     _, model = _save(tmp_path, nodes, inits)
     quantized = [n for n in model.graph.node if n.name in ("mm", "mm2")]
     assert sorted(n.name for n in _movement_into(model, quantized)) == ["cat", "gather", "reshape"]
+
+
+def test_elementwise_region_between_quantized_nodes(tmp_path):
+    """A residual sum and a sigmoid gate of quantized convolutions' outputs join the uint8 region; a product
+    that reads a float-kept node does not, nor does anything after it."""
+    from tadp.export.quantize import _elementwise_region
+
+    rng = np.random.default_rng(4)
+    inits = {k: rng.normal(size=(4, 4)).astype(np.float32) for k in ("wa", "wb", "wk")}
+    inits["bias"] = np.ones(4, np.float32)
+    nodes = [helper.make_node("MatMul", ["points", "wa"], ["a"], name="a"),
+             helper.make_node("MatMul", ["a", "wb"], ["b"], name="b"),
+             helper.make_node("Relu", ["b"], ["rb"], name="relu"),  # passed through, not quantized itself
+             helper.make_node("Add", ["a", "rb"], ["residual"], name="residual"),
+             helper.make_node("Sigmoid", ["residual"], ["gate"], name="sigmoid"),
+             helper.make_node("Mul", ["b", "gate"], ["gated"], name="gated"),
+             helper.make_node("Add", ["gated", "bias"], ["biased"], name="biased"),  # a constant does not count
+             helper.make_node("MatMul", ["biased", "wk"], ["kept"], name="kept"),
+             helper.make_node("Mul", ["kept", "biased"], ["product"], name="product"),
+             helper.make_node("Add", ["product", "a"], ["y"], name="after")]
+    _, model = _save(tmp_path, nodes, inits)
+    region = _elementwise_region(model, {"a", "b"})
+    assert [n.name for n in region] == ["residual", "sigmoid", "gated", "biased"]
