@@ -157,3 +157,25 @@ def test_parity_of_the_full_size_model(kitti_dir, tmp_path):
     report = run_parity(path, clouds, workdir=tmp_path)
     print(report.summary())
     assert report.ok, report.summary()
+
+
+def test_loose_gates_count_the_boxes_scored_at_least_their_sure_score():
+    """int8: a reference box under the gate's sure score may be missed (it crosses the threshold under int8
+    rounding); one at or above it may not; the matched boxes' scores are held either way."""
+    from tadp.export.parity import TOLERANCES, _match_boxes
+
+    gate = TOLERANCES["int8"]
+    boxes = np.array([[0, 0, 0, 4, 2, 1.5, 0], [10, 0, 0, 4, 2, 1.5, 0]], np.float32)
+    labels = np.zeros(2, np.int64)
+    scores = np.array([0.8, 0.15], np.float32)
+    ok = _match_boxes(boxes, scores, labels, boxes[:1], scores[:1] + 0.01, labels[:1], gate)
+    assert ok[2] and "1 of 1 scored >= 0.3" in ok[3]
+    missed_sure = _match_boxes(boxes, scores, labels, boxes[1:], scores[1:], labels[1:], gate)
+    assert not missed_sure[2]
+    off_score = _match_boxes(boxes, scores, labels, boxes, scores + np.float32(0.06), labels, gate)
+    assert not off_score[2]
+    # Only boxes under the sure score in the reference, none found: nothing that had to be found is missing.
+    assert _match_boxes(boxes[1:], scores[1:], labels[1:], boxes[:0], scores[:0], labels[:0], gate)[2]
+    assert not _match_boxes(boxes, scores, labels, boxes[:0], scores[:0], labels[:0], gate)[2]
+    # bf16 counts every box.
+    assert not _match_boxes(boxes, scores, labels, boxes[:1], scores[:1], labels[:1], TOLERANCES["bf16"])[2]

@@ -273,6 +273,21 @@ def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):
     assert len(Detector(path, threads=2).detect(np.zeros((0, 4), np.float32)).array) == 0
 
 
+def test_int8_file_passes_the_int8_parity_gate(shipped_onnx, shipped_int8, kitti_dir, tmp_path):
+    """``tadp parity`` on the whole-network int8 file against PyTorch on every real frame and the odd clouds:
+    the int8 gate (its stages are not compared; the boxes the graph scores 0.3 or more found at BEV IoU >= 0.5,
+    every matched score within 0.05)."""
+    from tadp.export.parity import robustness_clouds, run_parity
+
+    _, checkpoint = shipped_onnx
+    path, _ = shipped_int8
+    clouds = _frames(kitti_dir)
+    clouds |= robustness_clouds(clouds["000008"], np.random.default_rng(0))
+    report = run_parity(path, clouds, checkpoint=checkpoint, workdir=tmp_path)
+    assert report.gate["name"] == "int8" and report.ok, report.summary()
+    assert sum(c.boxes_torch for c in report.clouds if c.name in FRAMES) >= 5
+
+
 @needs_openvino
 def test_int8_file_runs_on_openvino(shipped_int8, kitti_dir):
     path, _ = shipped_int8
