@@ -139,3 +139,13 @@ def test_one_precision_spelling_and_the_old_one_still_read(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["export", "--precision", "bf16"])  # a runtime's precision, not a file's
     assert "choose from f32, int8" in capsys.readouterr().err
+
+
+def test_export_refuses_calibration_frames_it_cannot_read_before_exporting(tmp_path):
+    from tadp.cli import main
+
+    with pytest.raises(SystemExit, match="no velodyne/\\*.bin frames there"):
+        main(["export", "--precision", "int8", "--calibration-real", str(tmp_path), "--out", str(tmp_path / "a.onnx")])
+    with pytest.raises(SystemExit, match="add --precision int8"):
+        main(["export", "--calibration-real", str(tmp_path), "--out", str(tmp_path / "a.onnx")])
+    assert not (tmp_path / "a.onnx").exists()

@@ -15,6 +15,14 @@ def _export(args: argparse.Namespace) -> int:
     from tadp.export.files import export_file
 
     config_path = args.openpcdet_config
+    if args.calibration_real is not None:  # checked before the export's minute, not after it
+        from pathlib import Path
+
+        if args.precision != "int8":
+            raise SystemExit("tadp export: --calibration-real calibrates an int8 file: add --precision int8")
+        if not any((Path(args.calibration_real) / "velodyne").glob("*.bin")):
+            raise SystemExit(f"tadp export: --calibration-real {args.calibration_real}: no velodyne/*.bin frames "
+                             "there (a KITTI-layout folder with velodyne/ and calib/)")
     if config_path is None and args.checkpoint is None:
         args.checkpoint = default_checkpoint(args.preset) or "none"
     checkpoint = args.checkpoint if args.checkpoint not in (None, "none") else None
