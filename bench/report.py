@@ -15,6 +15,8 @@ def to_markdown(report: dict) -> str:
         lines += _runtimes(report)
     if "openvino_stages" in report:
         lines += _openvino_stages(report)
+    if "openvino_int8_stages" in report:
+        lines += _dense_rates(report)
     if "service" in report:
         lines += _service(report["service"])
     return "\n".join(lines)
@@ -129,6 +131,31 @@ def _openvino_stages(report: dict) -> list[str]:
             cells = [f"{p['stage_ms'][cloud][stage]:.1f}" for p in precisions.values()]
             lines.append(f"| {cloud} | {stage} | {'-' if onnx_ms is None else f'{onnx_ms:.1f}'} | "
                          + " | ".join(cells) + " |")
+    return lines
+
+
+# The stages whose arithmetic is dense convolution (TFRA, MSFA, TADH; a BEV backbone and head in other models).
+DENSE_STAGES = ("neck", "head")
+
+
+def _dense_rates(report: dict) -> list[str]:
+    """The dense network's arithmetic rate on OpenVINO, each file against the peak of the precision that runs
+    its arithmetic: the float32 file at f32 against the fp32 GEMM peak, the int8 file against the int8 peak."""
+    f32, int8 = report["openvino_stages"]["f32"]["stage_ms"], report["openvino_int8_stages"]["stage_ms"]
+    fp32_peak, int8_peak = report["gemm_peak_gflops"], report.get("int8_gemm_peak_gops")
+    lines = ["", f"The dense network ({' + '.join(DENSE_STAGES)}) on OpenVINO, from its node counters: the float32 "
+                 "file at f32 against the fp32 GEMM peak, the int8 file (its arithmetic in int8) against the int8 "
+                 "GEMM peak:", "",
+             "| cloud | GFLOP | float32 file ms | GFLOP/s | % of fp32 peak | int8 file ms | GOP/s | % of int8 peak | "
+             "int8 speed-up |", "|---|---|---|---|---|---|---|---|---|"]
+    for cloud, stages in int8.items():
+        gflop = sum(report["clouds"].get(cloud, {}).get("gflop", {}).get(s, 0.0) for s in DENSE_STAGES)
+        ms8 = sum(stages[s] for s in DENSE_STAGES)
+        ms32 = sum(f32.get(cloud, {}).get(s, 0.0) for s in DENSE_STAGES)
+        rate8, rate32 = gflop / (ms8 / 1e3), gflop / (ms32 / 1e3)
+        share8 = f"{100 * rate8 / int8_peak:.0f}%" if int8_peak else "-"
+        lines.append(f"| {cloud} | {gflop:.1f} | {ms32:.1f} | {rate32:.0f} | {100 * rate32 / fp32_peak:.0f}% | "
+                     f"{ms8:.1f} | {rate8:.0f} | {share8} | {ms32 / ms8:.2f}x |")
     return lines
 
 

@@ -93,7 +93,11 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             adapt = os.environ.get("TADP_ADAPT_DIR")
             real = real_calibration_clouds(adapt)[0] if adapt and not quick else []
             files["int8"] = str(Path(tmp) / "model.int8.onnx")
-            quantize_int8(production, files["int8"], calibration_clouds(4 if quick else 16) + real)
+            calibration = calibration_clouds(4 if quick else 16) + real
+            quantize_int8(production, files["int8"], calibration)
+            # The same quantization of the unsimplified copy: its nodes keep the stack traces that name stages.
+            files["int8 profiling"] = str(Path(tmp) / "profiling.int8.onnx")
+            quantize_int8(profiling, files["int8 profiling"], calibration)
         onnx_times = _runtime_timings(report, files, profiling, clouds, frames, threads, repeat, runtimes)
         report["clouds"] = {name: _cloud_row(model, points, onnx_times, name, name in frames, repeat)
                             for name, points in clouds.items()}
@@ -128,12 +132,16 @@ def _runtime_timings(report: dict, files: dict, profiling: str, clouds: dict, fr
         if runtimes:
             from tadp.runtime.openvino_backend import openvino_available
 
-            report["runtimes"], unavailable = pool.submit(runtime_worker, files, frames, threads, repeat).result()
+            timed = {k: v for k, v in files.items() if k in ("f32", "int8")}
+            report["runtimes"], unavailable = pool.submit(runtime_worker, timed, frames, threads, repeat).result()
             if unavailable:
                 report["runtimes_unavailable"] = unavailable
             if openvino_available():
                 report["openvino_stages"] = pool.submit(openvino_stage_worker, profiling, frames, threads,
                                                         repeat).result()
+                if "int8 profiling" in files:  # its arithmetic runs in int8 under OpenVINO's f32
+                    report["openvino_int8_stages"] = pool.submit(openvino_stage_worker, files["int8 profiling"],
+                                                                 frames, threads, repeat, ("f32",)).result()["f32"]
     return onnx_times
 
 

@@ -76,6 +76,13 @@ def test_quick_benchmark(kitti_dir):
             # (AVX2 EPYC, 1 thread, three runs of the worker), so the band is wider than onnxruntime's.
             ms = stages["run_ms"]["KITTI 000008"]
             assert 0.5 * ms < sum(per_stage.values()) < 2 * ms
+    if openvino_available():  # the int8 file's stages too, so its dense network's rate against the int8 peak
+        int8_stages = report["openvino_int8_stages"]["stage_ms"]["KITTI 000008"]
+        assert set(int8_stages) == set(STAGES) and int8_stages["neck"] > 0 and int8_stages["head"] > 0
+        assert report["openvino_int8_stages"]["unattributed_ms"]["KITTI 000008"] <= 0.02 * sum(int8_stages.values())
+        dense = sum(row["gflop"][s] for s in ("neck", "head"))
+        rate = dense / ((int8_stages["neck"] + int8_stages["head"]) / 1e3)
+        assert f"| {rate:.0f} | {100 * rate / report['int8_gemm_peak_gops']:.0f}% |" in to_markdown(report)
     table = to_markdown(report)
     assert "onnxruntime ms" in table and "index maps" in table and "requests/s" in table
     assert "GFLOP/s on real pairs" in table and "onnxruntime ms (stage alone)" in table
