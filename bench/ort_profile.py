@@ -162,8 +162,9 @@ def stage_subgraphs(original) -> tuple[dict, object]:
 def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
     """``({cloud: {stage: ms}}, {cloud: ms})``: each stage cut out of the graph and timed alone by the wall clock
     (the median of :func:`stage_median_ms`, the eager stages' rule), fed what the whole graph computed for it;
-    and the whole graph timed by the same rule right after them (what the stages add up to, in the same
-    window). Unlike the profiler's node times it carries no per-node profiling cost, and it is timed as the
+    and the whole graph timed by the same rule right before and right after them, the slower counting (what
+    the stages add up to, in the same window: a busy spell of the machine during the stages, measured on CI,
+    put one stage alone above the whole graph timed after it). Unlike the profiler's node times it carries no per-node profiling cost, and it is timed as the
     eager stages are: one stage at a time."""
     subgraphs, feeding = stage_subgraphs(original)
     feeder = create_session(feeding.SerializeToString(), threads)
@@ -175,10 +176,11 @@ def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
     for name, points in clouds.items():
         values = dict(zip(names, feeder.run(None, {"points": points})), points=points)
         out[name] = dict.fromkeys(STAGE_NAMES, 0.0)
+        before = stage_median_ms(lambda: whole.run(None, {"points": points}), repeat)
         for stage, (session, inputs) in sessions.items():
             feeds = {tensor: values[tensor] for tensor in inputs}
             out[name][stage] = stage_median_ms(lambda: session.run(None, feeds), repeat)
-        whole_ms[name] = stage_median_ms(lambda: whole.run(None, {"points": points}), repeat)
+        whole_ms[name] = max(before, stage_median_ms(lambda: whole.run(None, {"points": points}), repeat))
     return out, whole_ms
 
 

@@ -31,7 +31,8 @@ def test_quick_benchmark(kitti_dir):
     # node's kernel time runs inside its run; the sum of per-stage medians may pass the median run a little.
     assert 0.5 * row["onnx_profiled_run_ms"] < sum(row["onnx_stage_ms"].values()) < 1.2 * row["onnx_profiled_run_ms"]
     # Each stage cut out and timed alone by the wall clock: every stage of the graph, together about the whole
-    # graph timed by the same rule right after them (the cut adds each stage's own session overhead).
+    # graph timed by the same rule right before and after them, the slower counting (the cut adds each stage's own
+    # session overhead).
     alone = row["onnx_stage_alone_ms"]
     assert set(alone) == set(STAGES) and all(alone[s] > 0 for s in STAGES)
     assert 0.5 * row["onnx_alone_whole_ms"] < sum(alone.values()) < 2 * row["onnx_alone_whole_ms"]

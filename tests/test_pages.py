@@ -61,7 +61,8 @@ def _report(preset: str, service: bool = True) -> dict:
     report = {"preset": preset, "threads": 2, "repeat": 3, "command": "tadp bench", "gemm_peak_gflops": 100.0,
               "machine": {"cpu": "AMD EPYC", "cores": 2, "isa": ["avx2"]}, "clouds": {"KITTI 000008": cloud},
               "runtimes": {"f32 onnxruntime f32": {"KITTI 000008": 10.0}},
-              "openvino_stages": {"f32": {"stage_ms": {"KITTI 000008": stage}}}}
+              "openvino_stages": {"f32": {"stage_ms": {"KITTI 000008": stage}}},
+              "openvino_int8_stages": {"stage_ms": {"KITTI 000008": stage}}, "int8_gemm_peak_gops": 400.0}
     if service:
         report["service"] = dict(clients, peak_rss_mb=300.0, mixed_rss_mb=[290.0], mixed_requests_per_round=8)
     return report
