@@ -164,8 +164,8 @@ def _stage_alone_ms(original, clouds: dict, threads: int, repeat: int) -> dict:
     (the median of :func:`stage_median_ms`, the eager stages' rule), fed what the whole graph computed for it;
     and the whole graph timed by the same rule right before and right after them, the slower counting (what
     the stages add up to, in the same window: a busy spell of the machine during the stages, measured on CI,
-    put one stage alone above the whole graph timed after it). Unlike the profiler's node times it carries no per-node profiling cost, and it is timed as the
-    eager stages are: one stage at a time."""
+    put one stage alone above the whole graph timed after it). Unlike the profiler's node times it carries no
+    per-node profiling cost, and it is timed as the eager stages are: one stage at a time."""
     subgraphs, feeding = stage_subgraphs(original)
     feeder = create_session(feeding.SerializeToString(), threads)
     whole = create_session(original.SerializeToString(), threads)

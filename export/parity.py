@@ -13,10 +13,9 @@ The same file runs on either runtime (``runtime="onnxruntime" | "openvino"``). T
 about 3 and 2 significant digits and are held to their detections: at least 90 % of the reference's boxes found
 (same label; bf16: BEV IoU >= 0.9, scores within 0.02, measured on the shipped checkpoint's real frames: IoU >=
 0.946, scores within 0.0042; int8: of the boxes the graph scores 0.3 or more, at BEV IoU >= 0.5, scores within
-0.05). Their stages are not gated: a bf16 tensor's
-error follows its activations' range, which on real full sweeps reaches 1,600 in the neck at the map's edge where
-there is no car (the direction logits there were 192 of their peak of 273 apart, at a class probability of
-1e-4), and an int8 file has no stage outputs. Where stages are compared (f32), the integer ones must be identical.
+0.05). Their stages are not gated: a bf16 tensor's error follows its activations' range, which on real full
+sweeps reaches 1,600 in the neck at the map's edge where there is no car (the direction logits there were 192 of
+their peak of 273 apart, at a class probability of 1e-4), and an int8 file has no stage outputs. Where stages are compared (f32), the integer ones must be identical.
 
 Clouds: the real KITTI frames (export with one, validate on all) and clouds of other sizes and shapes: empty,
 one point, all out of range, duplicated points, NaN and Inf values, more non-empty voxels than the cap.

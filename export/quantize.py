@@ -145,18 +145,17 @@ def activation_ranges(fp32_path: str | Path, clouds: list[np.ndarray], method: s
         extremes: dict[str, list[tuple[float, float]]] = {}
         for cloud in clouds:
             if method in histogram:
-                _collect_histograms(calibrator, cloud)
-                continue
-            calibrator.collect_data(_Frames([cloud]))
-            for name, data in calibrator.compute_data().data.items():  # this frame's (min, max)
-                low, high = float(np.min(data.range_value[0])), float(np.max(data.range_value[1]))
-                extremes.setdefault(name, []).append((low, high))
-            calibrator.calibrate_tensors_range = None
+                frame = _collect_histograms(calibrator, cloud)
+            else:
+                calibrator.collect_data(_Frames([cloud]))
+                frame = {name: (float(np.min(data.range_value[0])), float(np.max(data.range_value[1])))
+                         for name, data in calibrator.compute_data().data.items()}
+                calibrator.calibrate_tensors_range = None
+            for name, extreme in frame.items():
+                extremes.setdefault(name, []).append(extreme)
         if method in histogram:
             ranges = {name: (float(np.min(data.range_value[0])), float(np.max(data.range_value[1])))
                       for name, data in calibrator.compute_data().data.items()}
-            extremes = {name: [(float(np.min(h[2])), float(np.max(h[3])))] for name, h in
-                        calibrator.collector.histogram_dict.items()}
     if method == "minmax":
         ranges = {n: (min(lo for lo, _ in v), max(hi for _, hi in v)) for n, v in extremes.items()}
     elif method == "moving-average":
@@ -166,9 +165,10 @@ def activation_ranges(fp32_path: str | Path, clouds: list[np.ndarray], method: s
     return ranges, maxima
 
 
-def _collect_histograms(calibrator, cloud: np.ndarray) -> None:
+def _collect_histograms(calibrator, cloud: np.ndarray) -> dict[str, tuple[float, float]]:
     """One frame into an onnxruntime histogram calibrator, its empty tensors left out (a quiet frame can leave a
-    sparse level or the top-K sampling empty, which its collector cannot reduce)."""
+    sparse level or the top-K sampling empty, which its collector cannot reduce). Returns the frame's
+    ``{tensor: (min, max)}``, which the spread rule reads."""
     from onnxruntime.quantization.calibrate import HistogramCollector
 
     names = [output.name for output in calibrator.infer_session.get_outputs()]
@@ -181,6 +181,17 @@ def _collect_histograms(calibrator, cloud: np.ndarray) -> None:
             num_quantized_bins=calibrator.num_quantized_bins, percentile=calibrator.percentile,
             scenario=calibrator.scenario)
     calibrator.collector.collect(frame)
+    return {name: (float(value[0].min()), float(value[0].max())) for name, value in frame.items()}
+
+
+def _producers_and_consumers(model: onnx.ModelProto) -> tuple[dict, dict[str, list]]:
+    """``({tensor: the node writing it}, {tensor: the nodes reading it})``."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    consumers: dict[str, list] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    return producer, consumers
 
 
 def range_spread(frame_maxima: list[float]) -> float:
@@ -201,10 +212,7 @@ def float_kept_nodes(model: onnx.ModelProto, first: bool = True, last: bool = Tr
     the calibration frames by more than ``max_spread`` (:func:`range_spread`). In the shipped model that is
     MSFA's scale mapping and the head behind it: ``P(x_n) * B(C(x_m))`` multiplies two activations, so its range
     goes with the square of the scene's, +-4 on a quiet frame and +-25,000 on a busy one."""
-    consumers: dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    _, consumers = _producers_and_consumers(model)
     arithmetic = [n for n in model.graph.node if n.op_type in QUANTIZED_OPS]
     # Values flow on through float tensors only: the scores' top-K picks the locations where TADH's deformable
     # convolutions are sampled (``HeadMaps.deferred``), but those are indices, not arithmetic on the scores.
@@ -260,13 +268,11 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     if canonical_precision(props.get("tadp.precision", "f32")) != "f32":
         raise ExportError(f"{fp32_path} is already {props['tadp.precision']}; quantize the float32 export")
     ranges, maxima = activation_ranges(fp32_path, clouds, method)
-    if method not in ("minmax", "moving-average"):  # the spread rule reads each frame's extremes
-        maxima = activation_ranges(fp32_path, clouds, "minmax")[1]
     kept = float_kept_nodes(source, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
-    movement = _movement_into(source, [n for n in source.graph.node if n.op_type in operators and n.name not in kept])
+    arithmetic = [n for n in source.graph.node if n.op_type in operators and n.name not in kept]
+    movement = _movement_into(source, arithmetic)
     if elementwise:
-        movement += _elementwise_region(source, {n.name for n in source.graph.node if n.op_type in operators
-                                                 and n.name not in kept} | {n.name for n in movement})
+        movement += _elementwise_region(source, {n.name for n in arithmetic + movement})
     overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
                  for name, (lo, hi) in ranges.items()}
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -277,8 +283,7 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
         quantize_static(
             str(fp32_path), str(staged), _Frames(clouds[:1]), quant_format=QuantFormat.QDQ,
             op_types_to_quantize=list(operators) + sorted({n.op_type for n in movement}),
-            nodes_to_quantize=[n.name for n in source.graph.node if n.op_type in operators and n.name not in kept]
-            + [n.name for n in movement], per_channel=True, reduce_range=True,
+            nodes_to_quantize=[n.name for n in arithmetic + movement], per_channel=True, reduce_range=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
             nodes_to_exclude=kept,
             extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
@@ -310,11 +315,7 @@ _MOVEMENT_OPS = ("Gather", "Reshape", "Concat")
 def _movement_into(model: onnx.ModelProto, quantized: list) -> list:
     """The chains of :data:`_MOVEMENT_OPS` nodes whose float output only feeds ``quantized`` nodes' activation
     (input 0) or further such chains: the sparse convolutions' ``Concat (zero row) -> Gather -> Reshape``."""
-    producer = {out: node for node in model.graph.node for out in node.output}
-    consumers: dict[str, list] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    producer, consumers = _producers_and_consumers(model)
     chosen: dict[str, onnx.NodeProto] = {}
     frontier = [node.input[0] for node in quantized]
     targets = {id(node) for node in quantized}
@@ -344,8 +345,8 @@ def _elementwise_region(model: onnx.ModelProto, quantized: set[str]) -> list:
     """The :data:`_ELEMENTWISE_OPS` nodes every float input of which comes from a ``quantized`` node or from such
     a node before it (in topological order), constants aside: TFRA's residual sums and self-calibration gates.
     A node reading a float-kept one (MSFA's product of two activations) is not among them."""
+    producer, _ = _producers_and_consumers(model)
     constants = {i.name for i in model.graph.initializer}
-    producer = {out: node for node in model.graph.node for out in node.output}
     constants |= {out for node in model.graph.node if node.op_type == "Constant" for out in node.output}
     inside = set(quantized)
     region = []

@@ -55,7 +55,10 @@ def test_histogram_ranges_lie_within_the_extremes(matmul_file, method):
     path, w = matmul_file
     clouds = _clouds() + [np.zeros((0, 4), np.float32)]  # an empty frame is left out, not an error
     lo, hi = activation_ranges(path, clouds, "minmax")[0]["y"]
-    got_lo, got_hi = activation_ranges(path, clouds, method)[0]["y"]
+    ranges, maxima = activation_ranges(path, clouds, method)
+    got_lo, got_hi = ranges["y"]
+    # Each frame's extremes come from the same pass (the spread rule reads them), the empty frame left out.
+    assert maxima["y"] == pytest.approx([np.abs(c @ w).max() for c in clouds if len(c)], rel=1e-6)
     assert lo <= got_lo < 0 < got_hi <= hi
     # The loud 7-point frame is 2 % of the values: a histogram method clips it, min / max does not.
     assert got_hi - got_lo < hi - lo
