@@ -42,10 +42,14 @@ parity: $(ONNX)
 serve: $(ONNX)
 	$(BIN)/tadp serve --onnx $(ONNX)
 
-# The shipped preset and the paper's, side by side (the paper's with untrained weights: timing only).
+# The shipped preset and the paper's, side by side (the paper's with untrained weights: timing only); then
+# OpenPCDet's own PointPillars and SECOND configs where they are beside the checkout (untrained: timing only).
 BENCH_PRESETS ?= tadp_lite_kitti_car tadp_kitti_car
+OPENPCDET_CFGS := $(abspath ../shared/reference/openpcdet/cfgs/kitti_models)
+BENCH_OPENPCDET ?= $(wildcard $(OPENPCDET_CFGS)/pointpillar.yaml $(OPENPCDET_CFGS)/second.yaml)
 bench: $(STAMP)
-	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) --repeat 3 --requests 5 \
+	$(BIN)/tadp bench $(foreach p,$(BENCH_PRESETS),--preset $(p)) $(foreach c,$(BENCH_OPENPCDET),--openpcdet-config $(c)) \
+	  --repeat 3 --requests 5 \
 	  --json artifacts/bench.json --markdown artifacts/bench.md --page docs/performance.md
 
 # The real labelled adaptation frames beside the checkout (never the test frames, never copied into it).

@@ -70,23 +70,27 @@ def headings(text: str) -> list[str]:
 
 def performance_page(reports: list[dict], stamp: dict) -> str:
     """``docs/performance.md`` from ``tadp bench``'s reports (one per preset)."""
-    from tadp.bench.report import to_markdown
+    from tadp.bench.report import peak_sources, to_markdown
 
     first = reports[0]
     lines = ["# Performance", "", stamp_line(stamp), "",
              "What each figure is: medians of repeated runs on the real KITTI frames and on the largest frame cut "
              "to growing radii; onnxruntime against PyTorch eager and spconv, per stage; the executed GFLOP per "
-             "stage against the fp32 GEMM peak measured on this machine in the same run. On another CPU the "
-             f"figures differ: run `{PERFORMANCE_COMMAND}` there.", "",
+             "stage against the fp32 GEMM peak measured on this machine in the same run; the presets, then OpenPCDet's "
+             "own configs where they are beside the checkout (a user's model: `tadp bench --openpcdet-config "
+             f"CFG=CKPT`). On another CPU the figures differ: run `{PERFORMANCE_COMMAND}` there.", "",
              "## Machine", "",
              f"- CPU: {first['machine']['cpu']}, {first['machine']['cores']} cores; instruction sets: "
              f"{', '.join(first['machine'].get('isa', [])) or 'none of those listed'}",
              f"- fp32 GEMM peak: {first['gemm_peak_gflops']:.0f} GFLOP/s"
-             + (f"; int8 GEMM peak (onnxruntime MatMulInteger, u8 x s8, 7-bit weights): "
-                f"{first['int8_gemm_peak_gops']:.0f} GOP/s" if "int8_gemm_peak_gops" in first else ""),
+             + peak_sources(first.get("gemm_peak_by_library_gflops"))
+             + (f"; int8 GEMM peak (u8 x s8, 7-bit weights): {first['int8_gemm_peak_gops']:.0f} GOP/s"
+                + peak_sources(first.get("int8_gemm_peak_by_library_gops")) if "int8_gemm_peak_gops" in first else ""),
              f"- threads: {first['threads']}; medians of {first['repeat']} runs", ""]
     for report in reports:
-        lines += [f"## `{report['preset']}`", "", to_markdown(report), ""]
+        title = (f"OpenPCDet `{Path(report['openpcdet_config']).name}`" if "openpcdet_config" in report
+                 else f"`{report['preset']}`")
+        lines += [f"## {title}", "", to_markdown(report), ""]
     return "\n".join(lines)
 
 

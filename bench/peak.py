@@ -1,6 +1,7 @@
 """The machine's GEMM throughput, measured in the same run as the model (the yardsticks of GFLOP/s and GOP/s):
-float32 in torch, and int8 in onnxruntime as its int8 files run it (``MatMulInteger``: uint8 activations against
-int8 weights, int32 sums, onnxruntime's own u8s8 kernels for the CPU's instruction sets)."""
+float32 in torch, onnxruntime and OpenVINO, and int8 in onnxruntime (``MatMulInteger``: uint8 activations against
+int8 weights, int32 sums, onnxruntime's own u8s8 kernels for the CPU's instruction sets) and OpenVINO; in each
+precision the best library counts."""
 
 from __future__ import annotations
 
@@ -8,19 +9,59 @@ import numpy as np
 
 from tadp.core.timing import best_ms
 
-__all__ = ["gemm_peak", "int8_gemm_peak", "int8_gemm_session"]
+__all__ = ["gemm_peak", "gemm_peaks", "int8_gemm_peak", "int8_gemm_peaks", "int8_gemm_session"]
 
 
-def gemm_peak(threads: int, repeat: int = 10) -> float:
-    """GFLOP/s of a 2048 x 2048 x 2048 float32 matmul in torch on ``threads`` threads: the best of ``repeat``
-    runs after two warm-ups. A peak is what the machine can reach, so the fastest run counts, not the median: on
-    a shared host a median caught in a slow spell put the yardstick below what the neck then achieved (one run
-    here measured 65 GFLOP/s, and the neck ran at 103)."""
+def gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[str, float]:
+    """GFLOP/s of a ``size``-cubed float32 matmul on ``threads`` threads in each library that runs this project's
+    float arithmetic: torch, onnxruntime, and OpenVINO where it is installed; each the best of ``repeat`` runs
+    after two warm-ups. A peak is what the machine can reach, so the fastest run counts, not the median: on a
+    shared host a median caught in a slow spell put the yardstick below what the neck then achieved (one run here
+    measured 65 GFLOP/s, and the neck ran at 103). Several libraries, because one alone can miss the machine's
+    peak by half: on an AVX-512 AMD EPYC torch's matmul reached 179 GFLOP/s, onnxruntime's 313, OpenVINO's 383."""
     import torch
 
     torch.set_num_threads(threads)
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    return 2 * 2048 ** 3 / (best_ms(lambda: a @ b, repeat, warmup=2) / 1e3) / 1e9
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    flop = 2 * size ** 3
+    peaks = {"torch": flop / (best_ms(lambda: a @ b, repeat, warmup=2) / 1e3) / 1e9}
+    model, feed = _float_gemm_graph(size)
+    from tadp.runtime.session import create_session
+
+    session = create_session(model.SerializeToString(), threads)
+    peaks["onnxruntime"] = flop / (best_ms(lambda: session.run(None, feed), repeat, warmup=2) / 1e3) / 1e9
+    from tadp.runtime.openvino_backend import openvino_available
+
+    if openvino_available():
+        import openvino as ov
+
+        core = ov.Core()
+        compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
+                                      {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
+        request = compiled.create_infer_request()
+        peaks["openvino"] = flop / (best_ms(lambda: request.infer({0: feed["a"]}), repeat, warmup=2) / 1e3) / 1e9
+    return peaks
+
+
+def gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
+    """The best of :func:`gemm_peaks`: the machine's float32 GEMM peak, GFLOP/s."""
+    return max(gemm_peaks(threads, repeat, size).values())
+
+
+def _float_gemm_graph(size: int):
+    """One ``MatMul`` of an input ``a [m, size]`` by a constant ``[size, size]`` float32, and a feed for it."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    weights = rng.standard_normal((size, size)).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "w"], ["y"])], "float_gemm",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["m", size])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", size])], [numpy_helper.from_array(weights, "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    onnx.checker.check_model(model)
+    return model, {"a": rng.standard_normal((size, size)).astype(np.float32)}
 
 
 def int8_gemm_session(k: int, n: int, weights: np.ndarray | None = None, threads: int = 1, seed: int = 0):
@@ -51,9 +92,51 @@ def int8_gemm_session(k: int, n: int, weights: np.ndarray | None = None, threads
     return session, weights
 
 
-def int8_gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
-    """GOP/s (two operations per multiply-add, as GFLOP/s counts them) of a ``size``-cubed int8 GEMM in
-    onnxruntime on ``threads`` threads: the best of ``repeat`` runs after two warm-ups, as :func:`gemm_peak`."""
-    session, _ = int8_gemm_session(size, size, threads=threads)
+def int8_gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[str, float]:
+    """GOP/s (two operations per multiply-add, as GFLOP/s counts them) of a ``size``-cubed int8 GEMM on ``threads``
+    threads, each the best of ``repeat`` runs after two warm-ups, as :func:`gemm_peaks`: onnxruntime's
+    ``MatMulInteger`` (:func:`int8_gemm_session`), and where installed OpenVINO's int8 kernel as it runs the int8
+    files, a ``MatMul`` between a quantize-dequantize of the float input and dequantized 7-bit weights."""
+    session, weights = int8_gemm_session(size, size, threads=threads)
     a = np.random.default_rng(1).integers(0, 256, (size, size), dtype=np.uint8)
-    return 2 * size ** 3 / (best_ms(lambda: session.run(None, {"a": a}), repeat, warmup=2) / 1e3) / 1e9
+    op = 2 * size ** 3
+    peaks = {"onnxruntime": op / (best_ms(lambda: session.run(None, {"a": a}), repeat, warmup=2) / 1e3) / 1e9}
+    from tadp.runtime.openvino_backend import openvino_available
+
+    if openvino_available():
+        import openvino as ov
+
+        core = ov.Core()
+        compiled = core.compile_model(core.read_model(_qdq_gemm_graph(weights).SerializeToString(), b""), "CPU",
+                                      {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
+        request = compiled.create_infer_request()
+        x = np.random.default_rng(2).uniform(-6, 6, (size, size)).astype(np.float32)
+        peaks["openvino"] = op / (best_ms(lambda: request.infer({0: x}), repeat, warmup=2) / 1e3) / 1e9
+    return peaks
+
+
+def int8_gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
+    """The best of :func:`int8_gemm_peaks`: the machine's int8 GEMM peak, GOP/s."""
+    return max(int8_gemm_peaks(threads, repeat, size).values())
+
+
+def _qdq_gemm_graph(weights: np.ndarray):
+    """``y = DQ(Q(a)) @ DQ(weights)``: a float input ``a [m, k]`` quantized to uint8 (scale 0.05, zero point 128)
+    against the int8 ``weights [k, n]`` (scale 0.01), the form the int8 files' arithmetic takes."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    k, n = weights.shape
+    constants = [numpy_helper.from_array(weights, "w"), numpy_helper.from_array(np.array(0.05, np.float32), "sa"),
+                 numpy_helper.from_array(np.array(128, np.uint8), "za"),
+                 numpy_helper.from_array(np.array(0.01, np.float32), "sw"),
+                 numpy_helper.from_array(np.array(0, np.int8), "zw")]
+    nodes = [helper.make_node("QuantizeLinear", ["a", "sa", "za"], ["aq"]),
+             helper.make_node("DequantizeLinear", ["aq", "sa", "za"], ["ad"]),
+             helper.make_node("DequantizeLinear", ["w", "sw", "zw"], ["wd"]),
+             helper.make_node("MatMul", ["ad", "wd"], ["y"])]
+    graph = helper.make_graph(nodes, "qdq_gemm", [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["m", k])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["m", n])], constants)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    onnx.checker.check_model(model)
+    return model

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from tadp.core.stages import STAGE_NAMES
 
-__all__ = ["to_markdown"]
+__all__ = ["peak_sources", "to_markdown"]
 
 
 def to_markdown(report: dict) -> str:
@@ -25,12 +25,17 @@ def to_markdown(report: dict) -> str:
 def _summary(report: dict) -> list[str]:
     peak = report["gemm_peak_gflops"]
     both = report.get("gemm_peak_measurements_gflops")
-    measured = f" (the better of {both[0]:.0f} before and {both[1]:.0f} after the timings)" if both else ""
+    measured = peak_sources(report.get("gemm_peak_by_library_gflops"),
+                          f"the better of {both[0]:.0f} before and {both[1]:.0f} after the timings" if both else "")
     isa = ", ".join(report["machine"].get("isa", [])) or "none of those listed"
-    lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}; {isa}); preset "
-             f"`{report['preset']}`; {report['threads']} threads for every contender (spconv: 1); medians of "
+    model = (f"OpenPCDet config `{report['openpcdet_config'].rsplit('/', 1)[-1]}`"
+             + ("" if report.get("checkpoint") else " (untrained weights: timing only)")
+             if "openpcdet_config" in report else f"preset `{report['preset']}`")
+    lines = [f"Machine: {report['machine']['cores']} cores ({report['machine']['cpu']}; {isa}); {model}; "
+             f"{report['threads']} threads for every contender (spconv: 1); medians of "
              f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s"
-             f"{measured}" + (f"; int8 GEMM peak (onnxruntime): {report['int8_gemm_peak_gops']:.0f} GOP/s"
+             f"{measured}" + (f"; int8 GEMM peak: {report['int8_gemm_peak_gops']:.0f} GOP/s"
+                              + peak_sources(report.get("int8_gemm_peak_by_library_gops"))
                               if "int8_gemm_peak_gops" in report else "") + ".",
              "", "| cloud | points | voxels | onnxruntime ms | PyTorch eager ms | speed-up | NMS ms | "
                  "spconv backbone (1 thr) ms | our backbone, torch (1 thr) ms |",
@@ -42,6 +47,13 @@ def _summary(report: dict) -> list[str]:
                      f"{r['speedup_onnx_vs_eager']:.2f}x | {r['nms_ms']:.1f} | "
                      f"{'-' if sp is None else f'{sp:.0f}'} | {'-' if ours is None else f'{ours:.0f}'} |")
     return lines
+
+
+def peak_sources(peaks: dict | None, more: str = "") -> str:
+    """`` (the best of torch 179, onnxruntime 313; more)``: a peak's measurement in each library, and ``more``."""
+    parts = (["the best of " + ", ".join(f"{lib} {v:.0f}" for lib, v in peaks.items())] if peaks else []) + \
+        ([more] if more else [])
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def _stages(report: dict) -> list[str]:

@@ -32,14 +32,14 @@ import numpy as np
 
 from .service_load import serve_and_load
 from .openvino_profile import openvino_stage_worker
-from .peak import gemm_peak, int8_gemm_peak
+from .peak import gemm_peaks, int8_gemm_peaks
 from .ort_profile import onnx_worker
 from .report import to_markdown
 from .runtimes import runtime_worker
 from .spconv_twin import backbone_vs_spconv
 from tadp.core.timing import median_ms
 
-__all__ = ["run_benchmark", "to_markdown", "median_ms"]
+__all__ = ["run_benchmark", "openpcdet_benchmark", "to_markdown", "median_ms"]
 
 
 # The instruction sets that set this machine's float32, bf16 and int8 speeds (the benchmark's hosts have differed
@@ -66,22 +66,26 @@ def machine_description() -> dict:
 
 
 def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndarray], threads: int = 2,
-                  repeat: int = 5, quick: bool = False, service_requests: int = 10, runtimes: bool = True) -> dict:
+                  repeat: int = 5, quick: bool = False, service_requests: int = 10, runtimes: bool = True,
+                  model=None, scaling: bool = True) -> dict:
     """The whole report of one preset: the GEMM peak before and after, onnxruntime's end-to-end and per-stage
-    times (and every runtime x precision with ``runtimes``), PyTorch eager and spconv per cloud, the service."""
+    times (and every runtime x precision with ``runtimes``), PyTorch eager and spconv per cloud, the service.
+
+    ``model``: a model built elsewhere (a user's OpenPCDet config, :func:`openpcdet_benchmark`) in place of
+    ``preset``'s, which then only names it; ``scaling``: also the largest frame cut to growing radii."""
     import torch
 
     from tadp.export.onnx_export import export_onnx
     from tadp.models import build_model
 
     torch.set_num_threads(threads)
-    model = build_model(preset, checkpoint)
+    model = build_model(preset, checkpoint) if model is None else model
     report: dict = {"preset": preset, "checkpoint": checkpoint, "threads": threads, "repeat": repeat,
                     "machine": machine_description(),
                     "command": "tadp bench" + (" --quick" if quick else "")}
-    peak_before = gemm_peak(threads)
+    peaks_before = gemm_peaks(threads)
     frame_points = next(iter(frames.values()))
-    clouds = {**frames, **_scaling_clouds(frames, quick)}
+    clouds = {**frames, **(_scaling_clouds(frames, quick) if scaling else {})}
     with tempfile.TemporaryDirectory() as tmp:
         production, profiling = str(Path(tmp) / "model.onnx"), str(Path(tmp) / "profiling.onnx")
         export_onnx(model, production, frame_points, checkpoint=checkpoint, unsimplified_copy=profiling)
@@ -109,9 +113,33 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
             report["service"] = serve_and_load(production, frame_points, threads, service_requests, mixed,
                                                mixed_rounds=1 if quick else 3)
     # Measured before and after the model's timings: the higher is the machine's peak in this run.
-    report["gemm_peak_measurements_gflops"] = [peak_before, gemm_peak(threads)]
+    peaks_after = gemm_peaks(threads)
+    report["gemm_peak_measurements_gflops"] = [max(peaks_before.values()), max(peaks_after.values())]
+    report["gemm_peak_by_library_gflops"] = {lib: max(peaks_before[lib], peaks_after[lib]) for lib in peaks_after}
     report["gemm_peak_gflops"] = max(report["gemm_peak_measurements_gflops"])
-    report["int8_gemm_peak_gops"] = int8_gemm_peak(threads)
+    report["int8_gemm_peak_by_library_gops"] = int8_gemm_peaks(threads)
+    report["int8_gemm_peak_gops"] = max(report["int8_gemm_peak_by_library_gops"].values())
+    return report
+
+
+def openpcdet_benchmark(config: str | Path, checkpoint: str | Path | None, frames: dict[str, np.ndarray],
+                        threads: int = 2, repeat: int = 5, quick: bool = False) -> dict:
+    """:func:`run_benchmark` for a user's OpenPCDet model (``checkpoint`` None: its fixed-seed initialisation,
+    timing only): float32 and int8 files on every runtime, per stage; no service and no range sweep (the presets'
+    report has them); with ``quick``, the first frame only. Raises ``ValueError`` for a model that does not read
+    the frames' 4 columns (x, y, z, intensity)."""
+    from tadp.models.openpcdet import build_model_from_openpcdet
+
+    model = build_model_from_openpcdet(config, checkpoint)
+    if model.config.point_features != 4:
+        raise ValueError(f"the model reads {model.config.point_features} point columns; the benchmark's KITTI "
+                         "frames have 4 (x, y, z, intensity)")
+    if quick:
+        frames = dict(list(frames.items())[:1])
+    report = run_benchmark(Path(config).stem, None if checkpoint is None else str(checkpoint), frames,
+                           threads=threads, repeat=repeat, quick=quick, service_requests=0, model=model,
+                           scaling=False)
+    report["openpcdet_config"] = str(config)
     return report
 
 
@@ -174,7 +202,7 @@ def _cloud_row(model, points: np.ndarray, onnx_times: dict, name: str, real: boo
            "sparse_gemm_onnx_ms": onnx_times["sparse_gemm_ms"][name],
            "sparse_real_pair_gflop": sparse_pair_flops(model, tensor) / 1e9}
     row["speedup_onnx_vs_eager"] = eager / row["onnx_ms"]
-    if real:
+    if real and model.backbone_3d is not None:  # PointPillars has no sparse backbone to hold against spconv
         row["spconv_backbone_ms"], row["ours_torch_backbone_1thread_ms"] = backbone_vs_spconv(
             model, features, indices, repeat)
     return row

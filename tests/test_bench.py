@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tadp.bench.run import run_benchmark, to_markdown
 from tadp.core.stages import STAGE_NAMES as STAGES
@@ -17,6 +18,10 @@ def test_quick_benchmark(kitti_dir):
     # test worker during either run put the profiled stages at 3.8x the end-to-end time (CI, 2 workers).
     report = run_benchmark("tiny", None, frames, threads=1, repeat=3, quick=True, service_requests=2)
     assert report["gemm_peak_gflops"] == max(report["gemm_peak_measurements_gflops"]) > 1
+    # The fp32 peak is the best library's, each library named with its own in the report.
+    assert report["gemm_peak_gflops"] == max(report["gemm_peak_by_library_gflops"].values())
+    assert all(f"{lib} {v:.0f}" in to_markdown(report) for lib, v in report["gemm_peak_by_library_gflops"].items())
+    assert report["int8_gemm_peak_gops"] == max(report["int8_gemm_peak_by_library_gops"].values())
     assert report["int8_gemm_peak_gops"] > 1 and "int8 GEMM peak" in to_markdown(report)
     flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").exists() else []
     assert report["machine"]["isa"] == [f for f in report["machine"]["isa"] if f in flags]  # read, not assumed
@@ -94,6 +99,36 @@ def test_quick_benchmark(kitti_dir):
     assert "Executed arithmetic rate" in table
     assert f"{rate:.0f} ({100 * rate / report['int8_gemm_peak_gops']:.0f}%)" in table
     assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
+
+
+OPENPCDET_CFGS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openpcdet" / "cfgs" / "kitti_models"
+
+
+@pytest.mark.skipif(not OPENPCDET_CFGS.is_dir(), reason=f"OpenPCDet's configs are not at {OPENPCDET_CFGS}")
+def test_openpcdet_config_benchmark(kitti_dir):
+    """A user's OpenPCDet model through the same report: float32 and int8 on every runtime, per stage, both files'
+    stages on OpenVINO; PointPillars has no sparse backbone to hold against spconv, and no service is loaded."""
+    from tadp.bench.run import openpcdet_benchmark
+    from tadp.runtime.openvino_backend import openvino_available
+
+    frames = {"KITTI 000008": load_frame(kitti_dir, "000008"), "KITTI 000001": load_frame(kitti_dir, "000001")}
+    report = openpcdet_benchmark(OPENPCDET_CFGS / "pointpillar.yaml", None, frames, threads=1, repeat=1, quick=True)
+    assert report["preset"] == "pointpillar" and report["openpcdet_config"].endswith("pointpillar.yaml")
+    row = report["clouds"]["KITTI 000008"]
+    assert list(report["clouds"]) == ["KITTI 000008"] and "service" not in report  # quick: the first frame only
+    assert "spconv_backbone_ms" not in row
+    # The pillar net and its scatter are the sparse backbone's stage; the 2-D backbone is the neck.
+    assert row["onnx_stage_ms"]["sparse backbone"] > 0 and row["gflop"]["neck"] > 10 * row["gflop"]["head"] > 0
+    assert {"f32 onnxruntime f32", "int8 onnxruntime f32"} <= set(report["runtimes"])
+    assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
+    table = to_markdown(report)
+    assert "OpenPCDet config `pointpillar.yaml` (untrained weights: timing only)" in table
+    if openvino_available():
+        int8_stages = report["openvino_int8_stages"]["stage_ms"]["KITTI 000008"]
+        assert int8_stages["neck"] > 0 and "The dense network" in table
+    with pytest.raises(ValueError, match="5 point columns"):
+        openpcdet_benchmark(OPENPCDET_CFGS.parent / "nuscenes_models" / "cbgs_voxel0075_res3d_centerpoint.yaml",
+                            None, frames)
 
 
 def test_both_gemm_forms_compute_the_sparse_convolution():
@@ -258,3 +293,31 @@ def test_int8_gemm_yardstick_computes_the_exact_integer_product():
         assert y.dtype == np.int32 and y.shape == (m, 19)
         np.testing.assert_array_equal(y, expected)
     assert int8_gemm_peak(1, repeat=2, size=128) > 0.1
+    # OpenVINO's yardstick graph: the float input quantized to uint8, times the dequantized 7-bit weights.
+    from tadp.bench.peak import _qdq_gemm_graph, int8_gemm_peaks
+    from tadp.runtime.openvino_backend import openvino_available
+    from tadp.runtime.session import create_session
+
+    x = rng.uniform(-6, 6, (9, 37)).astype(np.float32)
+    (y,) = create_session(_qdq_gemm_graph(weights).SerializeToString(), 1).run(None, {"a": x})
+    levels = np.clip(np.rint(x / np.float32(0.05)) + 128, 0, 255) - 128
+    np.testing.assert_allclose(y, (levels * 0.05) @ (weights * 0.01), rtol=1e-5, atol=1e-4)
+    peaks = int8_gemm_peaks(1, repeat=2, size=128)
+    assert set(peaks) == {"onnxruntime"} | ({"openvino"} if openvino_available() else set())
+
+
+def test_float_gemm_yardstick_in_every_library():
+    """The fp32 peak is the best of torch, onnxruntime and OpenVINO (where installed), each timing a product that
+    is right: the ONNX graph they run against numpy's."""
+    from tadp.bench.peak import _float_gemm_graph, gemm_peak, gemm_peaks
+    from tadp.runtime.openvino_backend import openvino_available
+    from tadp.runtime.session import create_session
+    from onnx import numpy_helper
+
+    model, feed = _float_gemm_graph(48)
+    (y,) = create_session(model.SerializeToString(), 1).run(None, feed)
+    weights = numpy_helper.to_array(model.graph.initializer[0])
+    np.testing.assert_allclose(y, feed["a"].astype(np.float64) @ weights, rtol=1e-4, atol=1e-3)
+    peaks = gemm_peaks(1, repeat=2, size=128)
+    assert set(peaks) == {"torch", "onnxruntime"} | ({"openvino"} if openvino_available() else set())
+    assert all(v > 0.1 for v in peaks.values()) and gemm_peak(1, repeat=2, size=128) > 0.1

@@ -141,6 +141,25 @@ def test_one_precision_spelling_and_the_old_one_still_read(capsys):
     assert "choose from f32, int8" in capsys.readouterr().err
 
 
+def test_bench_refuses_an_openpcdet_model_it_cannot_time_before_timing_anything(kitti_dir, tmp_path):
+    """A missing config, a model of 5 point columns (the frames have 4) and a missing checkpoint: each refused by
+    name before the presets' benchmark starts (no report written)."""
+    from pathlib import Path
+
+    from tadp.cli import main
+
+    cfgs = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openpcdet" / "cfgs"
+    out = tmp_path / "bench.json"
+    cases = [(str(tmp_path / "nope.yaml"), "cannot read")]
+    if cfgs.is_dir():
+        cases += [(str(cfgs / "nuscenes_models" / "cbgs_voxel0075_res3d_centerpoint.yaml"), "reads 5 point columns"),
+                  (f"{cfgs / 'kitti_models' / 'pointpillar.yaml'}={tmp_path / 'pp.pth'}", "no checkpoint file")]
+    for spec, why in cases:
+        with pytest.raises(SystemExit, match=why):
+            main(["bench", "--quick", "--openpcdet-config", spec, "--json", str(out)])
+    assert not out.exists()
+
+
 def test_export_refuses_calibration_frames_it_cannot_read_before_exporting(tmp_path):
     from tadp.cli import main
 

@@ -72,8 +72,11 @@ def test_performance_page_is_the_generators_output():
     text = _committed("performance.md")
     _check_stamp(text, PERFORMANCE_COMMAND)
     presets = [h for h in headings(text) if h.startswith("## `")]
+    openpcdet = [h for h in headings(text) if h.startswith("## OpenPCDet `")]
     assert presets, "the page names no preset"
-    expected = performance_page([_report(f"p{k}", service=k == 0) for k in range(len(presets))], STAMP)
+    reports = [_report(f"p{k}", service=k == 0) for k in range(len(presets))]
+    reports += [dict(_report(f"c{k}", service=False), openpcdet_config=f"cfgs/c{k}.yaml") for k in range(len(openpcdet))]
+    expected = performance_page(reports, STAMP)
     assert _structure(text) == _structure(expected)
 
 

@@ -23,6 +23,8 @@ def _bench(args: argparse.Namespace) -> int:
     wanted = ["000008", "000001"] if args.quick else [Path(p).stem for p in paths]
     frames = {f"KITTI {Path(p).stem}": read_cloud(p) for p in paths if Path(p).stem in wanted}
     presets = ["tiny"] if args.quick else (args.preset or [DEFAULT_PRESET])
+    for spec in args.openpcdet_config or []:  # refused before the presets' minutes, not after them
+        _check_openpcdet(spec)
     reports, sections = [], []
     for index, preset in enumerate(presets):
         checkpoint = None if args.quick else (args.checkpoint or default_checkpoint(preset))
@@ -33,6 +35,11 @@ def _bench(args: argparse.Namespace) -> int:
         reports.append(report)
         sections.append(f"### `{preset}`\n\n" + to_markdown(report))
         print(sections[-1], flush=True)
+    for spec in args.openpcdet_config or []:
+        report = _openpcdet_report(spec, frames, args)
+        reports.append(report)
+        sections.append(f"### `{report['preset']}`\n\n" + to_markdown(report))
+        print(sections[-1], flush=True)
     text = "\n\n".join(sections)
     page = None
     if args.page:
@@ -42,6 +49,39 @@ def _bench(args: argparse.Namespace) -> int:
     write_reports((args.json, json.dumps(reports if len(reports) > 1 else reports[0], indent=2)),
                   (args.markdown, text + "\n"), (args.page, page))
     return 0
+
+
+def _check_openpcdet(spec: str) -> None:
+    """``CFG[=CKPT]``: the config readable and supported, reading the frames' 4 columns; the checkpoint a file."""
+    from pathlib import Path
+
+    from tadp.models.openpcdet import OpenPCDetConfigError, detector_config_from_openpcdet, read_openpcdet_yaml
+
+    config, _, checkpoint = spec.partition("=")
+    try:
+        model = detector_config_from_openpcdet(read_openpcdet_yaml(config), Path(config).stem)
+    except (OpenPCDetConfigError, OSError) as error:
+        raise SystemExit(f"tadp bench: --openpcdet-config {spec}: {error}") from None
+    if model.point_features != 4:
+        raise SystemExit(f"tadp bench: --openpcdet-config {spec}: the model reads {model.point_features} point "
+                         "columns; the benchmark's KITTI frames have 4 (x, y, z, intensity)")
+    if checkpoint and not Path(checkpoint).is_file():
+        raise SystemExit(f"tadp bench: --openpcdet-config {spec}: no checkpoint file {checkpoint}")
+
+
+def _openpcdet_report(spec: str, frames: dict, args: argparse.Namespace) -> dict:
+    """One ``--openpcdet-config CFG[=CKPT]``; an unusable config, checkpoint or point layout ends the command with
+    its reason."""
+    from tadp.bench.run import openpcdet_benchmark
+    from tadp.models.build import CheckpointError
+    from tadp.models.openpcdet import OpenPCDetConfigError
+
+    config, _, checkpoint = spec.partition("=")
+    try:
+        return openpcdet_benchmark(config, checkpoint or None, frames, threads=args.threads,
+                                   repeat=1 if args.quick else args.repeat, quick=args.quick)
+    except (OpenPCDetConfigError, CheckpointError, OSError, ValueError) as error:
+        raise SystemExit(f"tadp bench: --openpcdet-config {spec}: {error}") from None
 
 
 def _bench_ops(args: argparse.Namespace) -> int:
@@ -89,6 +129,9 @@ def register(commands) -> None:
     bench.add_argument("--preset", action="append", default=None,
                        help=f"repeat for several presets side by side (default: {DEFAULT_PRESET})")
     bench.add_argument("--checkpoint", default=None)
+    bench.add_argument("--openpcdet-config", action="append", default=None, metavar="CFG.yaml[=CKPT.pth]",
+                       help="also benchmark this OpenPCDet model (repeatable), float32 and int8 per stage; without "
+                            "=CKPT its fixed-seed initialisation (timing only)")
     bench.add_argument("--quick", action="store_true", help="smoke mode: tiny preset, two frames, one run")
     bench.add_argument("--threads", type=int, default=2)
     bench.add_argument("--repeat", type=int, default=5)
