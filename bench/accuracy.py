@@ -7,7 +7,12 @@ bf16), on the held-out synthetic validation split and on the real KITTI frames:
   also finds: a box of the same label at BEV IoU >= 0.5, each box matched once, best score first;
 * ``AP40 3d``: Car 3-D AP40 at IoU 0.7, Moderate, on the synthetic split, and its delta from the reference;
 * ``recall``: labelled cars found at BEV IoU >= 0.5 on the real frames, and false positives;
-* ``ms``: the median time per frame (``raw`` + NMS) over the split.
+* ``ms``: the median time per frame (``raw`` + NMS) over the split;
+* ``box noise``: how far the combination moves the reference's matched boxes on the synthetic split (root mean
+  square per box parameter and score, and the mean 3-D IoU of the pairs), and the AP40 of the reference's own
+  boxes jittered by Gaussian noise of that size (five seeds): the split's AP40 falls by as much for the reference
+  moved alike, so a delta above reads against it as the metric's sensitivity to a box moved a few centimetres
+  (AP40's last recall point is reached or missed by a few boxes near IoU 0.7), not as detections lost.
 
 Nothing is tuned here: the score threshold is the file's. The real frames are only measured.
 """
@@ -24,7 +29,8 @@ from tadp.core.evaluation import evaluate_frames
 from tadp.core.geometry import bev_iou
 from tadp.core.kitti import read_points
 
-__all__ = ["Combination", "combinations", "matched_share", "compare_runtimes", "to_markdown"]
+__all__ = ["Combination", "combinations", "matched_pairs", "matched_share", "box_noise", "jittered_ap40",
+           "compare_runtimes", "to_markdown"]
 
 
 @dataclass(frozen=True)
@@ -49,23 +55,72 @@ def combinations(files: dict[str, Path], openvino: bool, bf16: bool = True) -> l
     return out
 
 
+def matched_pairs(reference: tuple, other: tuple, min_iou: float = 0.5) -> list[tuple[int, int]]:
+    """One frame's ``(reference index, other index)`` pairs: each reference box with the same-label box of ``other``
+    of the highest BEV IoU >= min_iou not taken yet, one to one, the reference's best-scored boxes first. Each
+    frame is ``(boxes [M, 7], scores [M], labels [M])``."""
+    (rb, rs, rl), (ob, _, ol) = reference, other
+    if not len(rb) or not len(ob):
+        return []
+    iou = np.where(rl[:, None] == ol[None, :], bev_iou(rb, ob), 0.0)
+    taken: set[int] = set()
+    pairs = []
+    for i in np.argsort(-rs):
+        candidates = [j for j in np.argsort(-iou[i]) if iou[i, j] >= min_iou and j not in taken]
+        if candidates:
+            taken.add(int(candidates[0]))
+            pairs.append((int(i), int(candidates[0])))
+    return pairs
+
+
 def matched_share(reference: list[tuple], other: list[tuple], min_iou: float = 0.5) -> tuple[int, int]:
-    """(matched, total) over frames: reference boxes with a same-label box of ``other`` at BEV IoU >= min_iou,
-    one to one, the reference's best-scored boxes matched first. Each frame is ``(boxes [M, 7], scores [M],
-    labels [M])``."""
-    matched = total = 0
-    for (rb, rs, rl), (ob, _, ol) in zip(reference, other):
-        total += len(rb)
-        if not len(rb) or not len(ob):
-            continue
-        iou = np.where(rl[:, None] == ol[None, :], bev_iou(rb, ob), 0.0)
-        taken: set[int] = set()
-        for i in np.argsort(-rs):
-            candidates = [j for j in np.argsort(-iou[i]) if iou[i, j] >= min_iou and j not in taken]
-            if candidates:
-                taken.add(int(candidates[0]))
-                matched += 1
-    return matched, total
+    """(matched, total) over frames: the reference boxes :func:`matched_pairs` pairs with a box of ``other``."""
+    matched = sum(len(matched_pairs(r, o, min_iou)) for r, o in zip(reference, other))
+    return matched, sum(len(r[0]) for r in reference)
+
+
+# The box parameters :func:`box_noise` measures, in the boxes' column order, and the score after them.
+BOX_PARAMETERS = ("x", "y", "z", "l", "w", "h", "yaw")
+
+
+def box_noise(reference: list[tuple], other: list[tuple]) -> dict:
+    """How far ``other`` moves the reference's boxes over frames (:func:`matched_pairs`): ``{"pairs": n, "rms":
+    {x, y, z, l, w, h (m), yaw (rad, the difference wrapped to [-pi/2, pi/2): a box turned half a turn is the same
+    box), score}, "mean_iou_3d": of the pairs}``."""
+    from tadp.core.geometry import iou_3d
+
+    diffs, ious = [], []
+    for r, o in zip(reference, other):
+        for i, j in matched_pairs(r, o):
+            d = np.asarray(o[0][j, :7], np.float64) - np.asarray(r[0][i, :7], np.float64)
+            d[6] = (d[6] + np.pi / 2) % np.pi - np.pi / 2
+            diffs.append(np.append(d, float(o[1][j]) - float(r[1][i])))
+            ious.append(float(iou_3d(r[0][i:i + 1, :7], o[0][j:j + 1, :7])[0, 0]))
+    if not diffs:
+        return {"pairs": 0, "rms": None, "mean_iou_3d": None}
+    rms = np.sqrt(np.mean(np.square(diffs), axis=0))
+    return {"pairs": len(diffs), "rms": dict(zip(BOX_PARAMETERS + ("score",), map(float, rms))),
+            "mean_iou_3d": float(np.mean(ious))}
+
+
+def jittered_ap40(root: Path, predictions: dict, frames: list[str], class_names, rms: dict,
+                  seeds: int = 5) -> list[float]:
+    """Car 3-D AP40 (Moderate, IoU 0.7) of ``predictions`` with each box parameter moved by Gaussian noise of
+    standard deviation ``rms[parameter]`` (scores and labels kept), once per seed 0..seeds-1."""
+    sigma = np.array([rms[p] for p in BOX_PARAMETERS])
+    out = []
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        moved = {}
+        for frame in frames:
+            boxes, scores, labels = predictions[frame]
+            boxes = np.array(boxes, np.float64, copy=True)
+            if len(boxes):
+                boxes[:, :7] += rng.normal(size=(len(boxes), 7)) * sigma
+                boxes[:, 3:6] = np.maximum(boxes[:, 3:6], 1e-3)
+            moved[frame] = (boxes.astype(np.float32), scores, labels)
+        out.append(evaluate_frames(root, moved, frames, class_names)["3d_AP40_moderate"])
+    return out
 
 
 def _detect_all(detector, clouds: dict[str, np.ndarray]) -> tuple[dict, list[float]]:
@@ -117,6 +172,11 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
         if real:
             row["real_matched"] = matched_share([ref_real[n] for n in real], [real_pred[n] for n in real])
         row["ap40_3d_delta"] = row["val"]["3d_AP40_moderate"] - ref_row["val"]["3d_AP40_moderate"]
+        if row is not ref_row:
+            row["box_noise"] = box_noise([ref_val[n] for n in names], [val_pred[n] for n in names])
+            if row["box_noise"]["rms"] is not None:
+                row["jittered_reference_ap40"] = jittered_ap40(val_dir, ref_val, names, class_names,
+                                                               row["box_noise"]["rms"])
         rows.append(row)
     return {"val_dir": str(val_dir), "val_frames": len(names), "kitti_dir": str(kitti_dir) if real else None,
             "threads": threads, "openvino": openvino, "rows": rows, "not_run": not_run}
@@ -140,4 +200,20 @@ def to_markdown(report: dict) -> str:
                "- | - | - |"))
     for combo, why in report.get("not_run", {}).items():
         lines += ["", f"Not run, `{combo}`: {why}."]
+    noisy = [r for r in report["rows"] if r.get("box_noise", {}).get("rms")]
+    if noisy:
+        lines += ["", "How far each combination moves the reference's boxes on the synthetic split (pairs matched at "
+                      "BEV IoU >= 0.5; root mean square of the differences), and the AP40 of the reference's own boxes "
+                      "moved by Gaussian noise of that size (5 seeds: lowest, highest; the reference's is "
+                      f"{report['rows'][0]['val']['3d_AP40_moderate']:.2f}):", "",
+                  "| file | runtime | precision | pairs | x, y, z cm | l, w, h cm | yaw deg | score | mean 3D IoU | "
+                  "reference moved alike: AP40 |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in noisy:
+            n, rms = r["box_noise"], r["box_noise"]["rms"]
+            cm = lambda keys: ", ".join(f"{100 * rms[k]:.1f}" for k in keys)  # noqa: E731
+            jittered = r.get("jittered_reference_ap40") or []
+            lines.append(f"| {r['file']} | {r['runtime']} | {r['precision']} | {n['pairs']} | {cm('xyz')} | "
+                         f"{cm('lwh')} | {np.degrees(rms['yaw']):.2f} | {rms['score']:.4f} | "
+                         f"{n['mean_iou_3d']:.3f} | "
+                         + (f"{min(jittered):.2f}-{max(jittered):.2f} |" if jittered else "- |"))
     return "\n".join(lines)

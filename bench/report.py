@@ -25,8 +25,7 @@ def to_markdown(report: dict) -> str:
 def _summary(report: dict) -> list[str]:
     peak = report["gemm_peak_gflops"]
     both = report.get("gemm_peak_measurements_gflops")
-    measured = peak_sources(report.get("gemm_peak_by_library_gflops"),
-                          f"the better of {both[0]:.0f} before and {both[1]:.0f} after the timings" if both else "")
+    measured = peak_sources(report.get("gemm_peak_by_library_gflops"), _before_after(both))
     isa = ", ".join(report["machine"].get("isa", [])) or "none of those listed"
     model = (f"OpenPCDet config `{report['openpcdet_config'].rsplit('/', 1)[-1]}`"
              + ("" if report.get("checkpoint") else " (untrained weights: timing only)")
@@ -35,7 +34,8 @@ def _summary(report: dict) -> list[str]:
              f"{report['threads']} threads for every contender (spconv: 1); medians of "
              f"{report['repeat']} runs; command `{report['command']}`. Measured fp32 GEMM peak: {peak:.0f} GFLOP/s"
              f"{measured}" + (f"; int8 GEMM peak: {report['int8_gemm_peak_gops']:.0f} GOP/s"
-                              + peak_sources(report.get("int8_gemm_peak_by_library_gops"))
+                              + peak_sources(report.get("int8_gemm_peak_by_library_gops"), _before_after(
+                                  report.get("int8_gemm_peak_measurements_gops")))
                               if "int8_gemm_peak_gops" in report else "") + ".",
              "", "| cloud | points | voxels | onnxruntime ms | PyTorch eager ms | speed-up | NMS ms | "
                  "spconv backbone (1 thr) ms | our backbone, torch (1 thr) ms |",
@@ -47,6 +47,11 @@ def _summary(report: dict) -> list[str]:
                      f"{r['speedup_onnx_vs_eager']:.2f}x | {r['nms_ms']:.1f} | "
                      f"{'-' if sp is None else f'{sp:.0f}'} | {'-' if ours is None else f'{ours:.0f}'} |")
     return lines
+
+
+def _before_after(measurements: list[float] | None) -> str:
+    return f"the better of {measurements[0]:.0f} before and {measurements[1]:.0f} after the timings" \
+        if measurements else ""
 
 
 def peak_sources(peaks: dict | None, more: str = "") -> str:

@@ -83,7 +83,7 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
     report: dict = {"preset": preset, "checkpoint": checkpoint, "threads": threads, "repeat": repeat,
                     "machine": machine_description(),
                     "command": "tadp bench" + (" --quick" if quick else "")}
-    peaks_before = gemm_peaks(threads)
+    peaks_before, int8_before = gemm_peaks(threads), int8_gemm_peaks(threads)
     frame_points = next(iter(frames.values()))
     clouds = {**frames, **(_scaling_clouds(frames, quick) if scaling else {})}
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,13 +112,15 @@ def run_benchmark(preset: str, checkpoint: str | None, frames: dict[str, np.ndar
                      for points in frames.values() for share in (1.0, 0.5, 0.1)]
             report["service"] = serve_and_load(production, frame_points, threads, service_requests, mixed,
                                                mixed_rounds=1 if quick else 3)
-    # Measured before and after the model's timings: the higher is the machine's peak in this run.
-    peaks_after = gemm_peaks(threads)
+    # Measured before and after the model's timings: the higher is the machine's peak in this run (a slow spell
+    # of the shared host put one measurement at 43 % of the other).
+    peaks_after, int8_after = gemm_peaks(threads), int8_gemm_peaks(threads)
     report["gemm_peak_measurements_gflops"] = [max(peaks_before.values()), max(peaks_after.values())]
     report["gemm_peak_by_library_gflops"] = {lib: max(peaks_before[lib], peaks_after[lib]) for lib in peaks_after}
     report["gemm_peak_gflops"] = max(report["gemm_peak_measurements_gflops"])
-    report["int8_gemm_peak_by_library_gops"] = int8_gemm_peaks(threads)
-    report["int8_gemm_peak_gops"] = max(report["int8_gemm_peak_by_library_gops"].values())
+    report["int8_gemm_peak_measurements_gops"] = [max(int8_before.values()), max(int8_after.values())]
+    report["int8_gemm_peak_by_library_gops"] = {lib: max(int8_before[lib], int8_after[lib]) for lib in int8_after}
+    report["int8_gemm_peak_gops"] = max(report["int8_gemm_peak_measurements_gops"])
     return report
 
 

@@ -22,6 +22,7 @@ def test_quick_benchmark(kitti_dir):
     assert report["gemm_peak_gflops"] == max(report["gemm_peak_by_library_gflops"].values())
     assert all(f"{lib} {v:.0f}" in to_markdown(report) for lib, v in report["gemm_peak_by_library_gflops"].items())
     assert report["int8_gemm_peak_gops"] == max(report["int8_gemm_peak_by_library_gops"].values())
+    assert report["int8_gemm_peak_gops"] == max(report["int8_gemm_peak_measurements_gops"])
     assert report["int8_gemm_peak_gops"] > 1 and "int8 GEMM peak" in to_markdown(report)
     flags = Path("/proc/cpuinfo").read_text().split() if Path("/proc/cpuinfo").exists() else []
     assert report["machine"]["isa"] == [f for f in report["machine"]["isa"] if f in flags]  # read, not assumed

@@ -329,3 +329,52 @@ def test_matched_share_by_hand():
     two = (np.concatenate([box, box]), np.array([0.9, 0.8]), np.array([0, 0]))
     assert matched_share([two], [(shifted, np.array([0.5]), np.array([0]))]) == (1, 2)  # matched once only
     assert matched_share([one], [(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64))]) == (0, 1)
+
+
+def test_box_noise_by_hand():
+    """The root mean square of matched boxes' differences per parameter, a yaw half a turn apart counted as the
+    same box, and the pairs' mean 3-D IoU."""
+    from tadp.bench.accuracy import box_noise
+
+    box = np.array([[10.0, 0, -1, 4, 2, 1.5, 0.0]])
+    moved = box + np.array([[0.2, 0, 0, 0, 0, 0, np.pi + 0.1]])  # the same box turned half a turn, then 0.1 rad
+    far = box + np.array([[3.0, 0, 0, 0, 0, 0, 0]])  # BEV IoU 1 / 7: not matched
+    reference = [(box, np.array([0.9]), np.array([0])), (box, np.array([0.8]), np.array([0]))]
+    other = [(moved, np.array([0.6]), np.array([0])), (far, np.array([0.8]), np.array([0]))]
+    noise = box_noise(reference, other)
+    assert noise["pairs"] == 1
+    rms = noise["rms"]
+    assert rms["x"] == pytest.approx(0.2) and rms["yaw"] == pytest.approx(0.1) and rms["score"] == pytest.approx(0.3)
+    assert rms["y"] == rms["z"] == rms["l"] == rms["w"] == rms["h"] == 0
+    from tadp.core.geometry import iou_3d
+
+    assert noise["mean_iou_3d"] == pytest.approx(float(iou_3d(box, moved)[0, 0])) and 0.8 < noise["mean_iou_3d"] < 0.9
+    assert box_noise(reference, [(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64))] * 2)["pairs"] == 0
+
+
+def test_jittered_ap40_moves_the_boxes_only(tmp_path):
+    """A generated split's labels as detections (distinct scores): unmoved they score what the evaluator gives
+    them; moved by 0.3 m of noise per parameter their 3-D IoU falls under 0.7 and so does the AP; the same seeds
+    give the same figures, and the caller's boxes stay where they were."""
+    from tadp.bench.accuracy import BOX_PARAMETERS, jittered_ap40
+    from tadp.core.evaluation import evaluate_frames
+    from tadp.core.kitti import Calibration, camera_to_lidar_boxes, read_labels
+    from tadp.models.training.synth import write_dataset
+
+    write_dataset(tmp_path, 4, seed=900_000, progress=False)
+    frames = sorted(p.stem for p in (tmp_path / "label_2").glob("*.txt"))
+    predictions = {}
+    for frame in frames:
+        cars = [o for o in read_labels(tmp_path / "label_2" / f"{frame}.txt") if o.type == "Car"]
+        calib = Calibration.from_file(tmp_path / "calib" / f"{frame}.txt")
+        boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in cars]), calib).astype(np.float32)
+        scores = (0.99 - 0.01 * np.arange(len(boxes)) - 0.001 * len(predictions)).astype(np.float32)
+        predictions[frame] = (boxes, scores, np.zeros(len(boxes), np.int64))
+    given = {frame: boxes.copy() for frame, (boxes, _, _) in predictions.items()}
+    exact = evaluate_frames(tmp_path, predictions, frames, ("Car",))["3d_AP40_moderate"]
+    still = jittered_ap40(tmp_path, predictions, frames, ("Car",), dict.fromkeys(BOX_PARAMETERS, 0.0), seeds=2)
+    assert still == [exact, exact] and exact > 20
+    moved = jittered_ap40(tmp_path, predictions, frames, ("Car",), dict.fromkeys(BOX_PARAMETERS, 0.3), seeds=2)
+    assert all(ap < exact - 20 for ap in moved)
+    assert jittered_ap40(tmp_path, predictions, frames, ("Car",), dict.fromkeys(BOX_PARAMETERS, 0.3), seeds=2) == moved
+    assert all(np.array_equal(predictions[f][0], given[f]) for f in frames)
