@@ -104,9 +104,13 @@ def card_runs(kitti_dir, tmp_path_factory):
     row = {"file": "f32", "runtime": "onnxruntime", "precision": "f32", "name": "f32 onnxruntime f32",
            "ms_median": 100.0, "val": {"3d_AP40_moderate": 90.0}, "real": real, "val_matched": [1, 1],
            "real_matched": [1, 1], "ap40_3d_delta": 0.0}
+    # A second combination, with how far it moves the reference's boxes.
+    rms = dict.fromkeys(("x", "y", "z", "l", "w", "h", "yaw", "score"), 0.01)
+    int8 = dict(row, file="int8", name="int8 onnxruntime f32", box_noise={"pairs": 1, "rms": rms, "mean_iou_3d": 0.97},
+                jittered_reference_ap40=[89.0, 90.0])
     (runs / "accuracy.json").write_text(json.dumps({"val_dir": "runs/synth/val", "val_frames": 7,
                                                     "kitti_dir": str(kitti_dir), "threads": 1, "openvino": False,
-                                                    "rows": [row], "not_run": {}}))
+                                                    "rows": [row, int8], "not_run": {}}))
     return runs
 
 
