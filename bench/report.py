@@ -50,12 +50,13 @@ def _summary(report: dict) -> list[str]:
 
 
 def _before_after(measurements: list[float] | None) -> str:
-    return f"the better of {measurements[0]:.0f} before and {measurements[1]:.0f} after the timings" \
+    return f"this section measured {measurements[0]:.0f} before and {measurements[1]:.0f} after its timings" \
         if measurements else ""
 
 
 def peak_sources(peaks: dict | None, more: str = "") -> str:
-    """`` (the best of torch 179, onnxruntime 313; more)``: a peak's measurement in each library, and ``more``."""
+    """`` (the best of torch 179, onnxruntime 313; more)``: a peak's best measurement in each library (over the
+    run, where :func:`tadp.bench.run.share_run_peaks` shared them), and ``more``."""
     parts = (["the best of " + ", ".join(f"{lib} {v:.0f}" for lib, v in peaks.items())] if peaks else []) + \
         ([more] if more else [])
     return f" ({'; '.join(parts)})" if parts else ""

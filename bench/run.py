@@ -39,7 +39,7 @@ from .runtimes import runtime_worker
 from .spconv_twin import backbone_vs_spconv
 from tadp.core.timing import median_ms
 
-__all__ = ["run_benchmark", "openpcdet_benchmark", "to_markdown", "median_ms"]
+__all__ = ["run_benchmark", "openpcdet_benchmark", "share_run_peaks", "to_markdown", "median_ms"]
 
 
 # The instruction sets that set this machine's float32, bf16 and int8 speeds (the benchmark's hosts have differed
@@ -143,6 +143,31 @@ def openpcdet_benchmark(config: str | Path, checkpoint: str | Path | None, frame
                            scaling=False)
     report["openpcdet_config"] = str(config)
     return report
+
+
+# (name of the peak, of its measurements in a section, of its figure per library)
+_PEAKS = (("gemm_peak_gflops", "gemm_peak_measurements_gflops", "gemm_peak_by_library_gflops"),
+          ("int8_gemm_peak_gops", "int8_gemm_peak_measurements_gops", "int8_gemm_peak_by_library_gops"))
+
+
+def share_run_peaks(reports: list[dict]) -> None:
+    """One machine, one peak per precision: every report of a run gets the best that any of them measured (each
+    library's best too), in place; its own measurements stay under theirs. A section measured only in a slow
+    spell of the shared host otherwise reads against a low yardstick: one run's SECOND section measured fp32
+    304 GFLOP/s where the sections before it measured 370-411, and put its dense network at 128 % of that."""
+    for peak, measurements, libraries in _PEAKS:
+        measured = [r for r in reports if peak in r]
+        if not measured:
+            continue
+        best = max(r[peak] for r in measured)
+        per_library: dict[str, float] = {}
+        for r in measured:
+            for lib, value in r.get(libraries, {}).items():
+                per_library[lib] = max(per_library.get(lib, 0.0), value)
+        for r in measured:
+            r[peak] = best
+            if per_library:
+                r[libraries] = dict(per_library)
 
 
 def _scaling_clouds(frames: dict[str, np.ndarray], quick: bool) -> dict[str, np.ndarray]:

@@ -322,3 +322,22 @@ def test_float_gemm_yardstick_in_every_library():
     peaks = gemm_peaks(1, repeat=2, size=128)
     assert set(peaks) == {"torch", "onnxruntime"} | ({"openvino"} if openvino_available() else set())
     assert all(v > 0.1 for v in peaks.values()) and gemm_peak(1, repeat=2, size=128) > 0.1
+
+
+def test_run_peaks_are_shared_by_every_section():
+    """One machine, one yardstick per precision: each section of a run reads against the best peak any of them
+    measured (each library's best too), its own measurements kept; a report without an int8 peak stays without."""
+    from tadp.bench.run import share_run_peaks
+
+    fast = {"gemm_peak_gflops": 400.0, "gemm_peak_measurements_gflops": [400.0, 350.0],
+            "gemm_peak_by_library_gflops": {"torch": 180.0, "onnxruntime": 400.0},
+            "int8_gemm_peak_gops": 900.0, "int8_gemm_peak_by_library_gops": {"onnxruntime": 900.0}}
+    slow = {"gemm_peak_gflops": 300.0, "gemm_peak_measurements_gflops": [280.0, 300.0],
+            "gemm_peak_by_library_gflops": {"torch": 190.0, "onnxruntime": 300.0},
+            "int8_gemm_peak_gops": 1300.0, "int8_gemm_peak_by_library_gops": {"onnxruntime": 1300.0}}
+    plain = {"gemm_peak_gflops": 100.0}
+    share_run_peaks([fast, slow, plain])
+    assert fast["gemm_peak_gflops"] == slow["gemm_peak_gflops"] == plain["gemm_peak_gflops"] == 400.0
+    assert fast["int8_gemm_peak_gops"] == slow["int8_gemm_peak_gops"] == 1300.0 and "int8_gemm_peak_gops" not in plain
+    assert slow["gemm_peak_by_library_gflops"] == {"torch": 190.0, "onnxruntime": 400.0}
+    assert slow["gemm_peak_measurements_gflops"] == [280.0, 300.0]  # its own, kept

@@ -40,6 +40,11 @@ def _bench(args: argparse.Namespace) -> int:
         reports.append(report)
         sections.append(f"### `{report['preset']}`\n\n" + to_markdown(report))
         print(sections[-1], flush=True)
+    if len(reports) > 1:
+        from tadp.bench.run import share_run_peaks
+
+        share_run_peaks(reports)
+        sections = [f"### `{r['preset']}`\n\n" + to_markdown(r) for r in reports]
     text = "\n\n".join(sections)
     page = None
     if args.page:
