@@ -145,9 +145,8 @@ def openpcdet_benchmark(config: str | Path, checkpoint: str | Path | None, frame
     return report
 
 
-# (name of the peak, of its measurements in a section, of its figure per library)
-_PEAKS = (("gemm_peak_gflops", "gemm_peak_measurements_gflops", "gemm_peak_by_library_gflops"),
-          ("int8_gemm_peak_gops", "int8_gemm_peak_measurements_gops", "int8_gemm_peak_by_library_gops"))
+# (a report's peak, its figure per library), per precision
+_PEAKS = (("gemm_peak_gflops", "gemm_peak_by_library_gflops"), ("int8_gemm_peak_gops", "int8_gemm_peak_by_library_gops"))
 
 
 def share_run_peaks(reports: list[dict]) -> None:
@@ -155,7 +154,7 @@ def share_run_peaks(reports: list[dict]) -> None:
     library's best too), in place; its own measurements stay under theirs. A section measured only in a slow
     spell of the shared host otherwise reads against a low yardstick: one run's SECOND section measured fp32
     304 GFLOP/s where the sections before it measured 370-411, and put its dense network at 128 % of that."""
-    for peak, measurements, libraries in _PEAKS:
+    for peak, libraries in _PEAKS:
         measured = [r for r in reports if peak in r]
         if not measured:
             continue
