@@ -33,14 +33,20 @@ def gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[str, fl
     from tadp.runtime.openvino_backend import openvino_available
 
     if openvino_available():
-        import openvino as ov
-
-        core = ov.Core()
-        compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
-                                      {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
-        request = compiled.create_infer_request()
-        peaks["openvino"] = flop / (best_ms(lambda: request.infer({0: feed["a"]}), repeat, warmup=2) / 1e3) / 1e9
+        peaks["openvino"] = flop / (_openvino_best_ms(model, feed["a"], threads, repeat) / 1e3) / 1e9
     return peaks
+
+
+def _openvino_best_ms(model, x: np.ndarray, threads: int, repeat: int) -> float:
+    """The fastest of ``repeat`` OpenVINO runs (f32 inference precision, after two warm-ups) of the one-input
+    ONNX ``model`` on ``x``."""
+    import openvino as ov
+
+    core = ov.Core()
+    compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
+                                  {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
+    request = compiled.create_infer_request()
+    return best_ms(lambda: request.infer({0: x}), repeat, warmup=2)
 
 
 def gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
@@ -104,14 +110,8 @@ def int8_gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[st
     from tadp.runtime.openvino_backend import openvino_available
 
     if openvino_available():
-        import openvino as ov
-
-        core = ov.Core()
-        compiled = core.compile_model(core.read_model(_qdq_gemm_graph(weights).SerializeToString(), b""), "CPU",
-                                      {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
-        request = compiled.create_infer_request()
         x = np.random.default_rng(2).uniform(-6, 6, (size, size)).astype(np.float32)
-        peaks["openvino"] = op / (best_ms(lambda: request.infer({0: x}), repeat, warmup=2) / 1e3) / 1e9
+        peaks["openvino"] = op / (_openvino_best_ms(_qdq_gemm_graph(weights), x, threads, repeat) / 1e3) / 1e9
     return peaks
 
 
