@@ -107,9 +107,13 @@ adapt: synthetic-data adapt-frames
 	  --fold runs/adapt/fold-a.onnx=$(FOLD_A_HELD) --fold runs/adapt/fold-b.onnx=$(FOLD_B_HELD) \
 	  --record-in-checkpoint checkpoints/$(PRESET).safetensors --json runs/adapt/calibration.json
 
-# The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames.
+# The model card's figures: the shipped file on the held-out synthetic split and on the real KITTI frames. Four
+# more held-out splits (seeds of their own, read by nothing else) give each runtime x precision's AP40 on every
+# split, their mean and pooled: where one split's last recall point falls differs from split to split.
+HELD_OUT_SEEDS ?= 200000 210000 220000 230000
 card: $(ONNX)
 	$(BIN)/tadp synth --out runs/synth/val --frames 200 --seed 100000 --keep-current
+	$(foreach s,$(HELD_OUT_SEEDS),$(BIN)/tadp synth --out runs/synth/held-out-$(s) --frames 200 --seed $(s) --keep-current &&) true
 	$(BIN)/tadp detect runs/synth/val/velodyne/*.bin --onnx $(ONNX) --kitti-labels runs/card/val \
 	  --calib runs/synth/val/calib --json runs/card/val.json
 	$(BIN)/tadp eval --gt runs/synth/val --pred runs/card/val --json runs/card/val-eval.json
@@ -117,6 +121,7 @@ card: $(ONNX)
 	  --calib $(TADP_KITTI_DIR)/calib --json runs/card/kitti.json --png runs/card/png --labels $(TADP_KITTI_DIR)/label_2
 	$(BIN)/tadp eval --gt $(TADP_KITTI_DIR) --pred runs/card/kitti --json runs/card/kitti-eval.json
 	$(BIN)/tadp export --preset $(PRESET) --precision int8 $(if $(TADP_ADAPT_DIR),--calibration-real $(TADP_ADAPT_DIR)) --out $(INT8)
-	$(BIN)/tadp accuracy --onnx $(ONNX) --int8 $(INT8) --val runs/synth/val --json runs/card/accuracy.json \
+	$(BIN)/tadp accuracy --onnx $(ONNX) --int8 $(INT8) --val runs/synth/val \
+	  $(foreach s,$(HELD_OUT_SEEDS),--val runs/synth/held-out-$(s)) --json runs/card/accuracy.json \
 	  --markdown runs/card/accuracy.md
 	$(BIN)/tadp card --runs runs/card --onnx $(ONNX) --preset $(PRESET) --out docs/model-card.md

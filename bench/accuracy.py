@@ -6,6 +6,9 @@ bf16), on the held-out synthetic validation split and on the real KITTI frames:
 * ``matched``: the share of the reference's boxes (float32 file in onnxruntime, after NMS) that the combination
   also finds: a box of the same label at BEV IoU >= 0.5, each box matched once, best score first;
 * ``AP40 3d``: Car 3-D AP40 at IoU 0.7, Moderate, on the synthetic split, and its delta from the reference;
+  given further held-out splits (disjoint seeds), the AP40 on each, their mean and the AP40 of all their frames
+  pooled: one split's AP40 moves by a whole recall point (2.5 % of its precision) when a few boxes cross IoU 0.7,
+  and where that point falls differs from split to split;
 * ``recall``: labelled cars found at BEV IoU >= 0.5 on the real frames, and false positives;
 * ``ms``: the median time per frame (``raw`` + NMS) over the split;
 * ``box noise``: how far the combination moves the reference's matched boxes on the synthetic split (root mean
@@ -25,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tadp.core.evaluation import evaluate_frames
+from tadp.core.evaluation import evaluate_frames, evaluate_pooled
 from tadp.core.geometry import bev_iou
 from tadp.core.kitti import read_points
 
-__all__ = ["Combination", "combinations", "matched_pairs", "matched_share", "box_noise", "jittered_ap40",
-           "compare_runtimes", "to_markdown"]
+__all__ = ["Combination", "SplitError", "combinations", "matched_pairs", "matched_share", "box_noise",
+           "jittered_ap40", "compare_runtimes", "to_markdown"]
 
 
 @dataclass(frozen=True)
@@ -133,9 +136,56 @@ def _detect_all(detector, clouds: dict[str, np.ndarray]) -> tuple[dict, list[flo
     return predictions, seconds
 
 
-def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_dir: str | Path | None = None,
+def _frame_names(split: Path, limit: int | None) -> list[str]:
+    return sorted(p.stem for p in (split / "velodyne").glob("*.bin"))[:limit]
+
+
+def _split_ap40(detector, splits: list[Path], limit: int | None, first: dict) -> tuple[list[dict], dict]:
+    """Per split ``{"dir", "frames", "3d_AP40_moderate"}`` and the pooled ``{"frames", "3d_AP40_moderate"}``;
+    ``first``: the predictions on ``splits[0]``, already made. The other splits are read a frame at a time: a
+    thousand full sweeps do not fit in memory at once."""
+    class_names = detector.post.class_names
+    parts = [(splits[0], first, _frame_names(splits[0], limit))]
+    for split in splits[1:]:
+        names, predictions = _frame_names(split, limit), {}
+        for name in names:
+            result = detector.detect(read_points(split / "velodyne" / f"{name}.bin"))
+            predictions[name] = (result.array, result.scores, result.labels)
+        parts.append((split, predictions, names))
+    per_split = [{"dir": str(split), "frames": len(names),
+                  "3d_AP40_moderate": evaluate_frames(split, predictions, names, class_names)["3d_AP40_moderate"]}
+                 for split, predictions, names in parts]
+    pooled = {"frames": sum(len(names) for _, _, names in parts),
+              "3d_AP40_moderate": evaluate_pooled(parts, class_names)["3d_AP40_moderate"]}
+    return per_split, pooled
+
+
+class SplitError(ValueError):
+    """A held-out split :func:`compare_runtimes` cannot measure on."""
+
+
+def _check_splits(splits: list[Path]) -> None:
+    """Refuse, before any detection, a split without frames or labels, and one given twice (pooled, its frames
+    would count twice)."""
+    if not splits:
+        raise SplitError("no held-out split given")
+    seen = set()
+    for split in splits:
+        if not any((split / "velodyne").glob("*.bin")):
+            raise SplitError(f"{split} has no frames (velodyne/*.bin)")
+        if not (split / "label_2").is_dir():
+            raise SplitError(f"{split} has no labels (label_2/)")
+        if split.resolve() in seen:
+            raise SplitError(f"{split} is given twice")
+        seen.add(split.resolve())
+
+
+def compare_runtimes(files: dict[str, str | Path], val_dirs: str | Path | list, kitti_dir: str | Path | None = None,
                      val_frames: int | None = None, threads: int = 2, openvino: bool | None = None) -> dict:
-    """The table of the module docstring. ``files``: ``{"f32": path, "int8": path}`` (int8 optional)."""
+    """The table of the module docstring. ``files``: ``{"f32": path, "int8": path}`` (int8 optional).
+    ``val_dirs``: the held-out synthetic split, or a list of them (disjoint seeds): every figure is measured on the
+    first; with more than one, each row also has ``held_out`` (AP40 per split) and ``pooled`` (over all their
+    frames). ``val_frames``: the first N frames of each."""
     from tadp.runtime.detector import Detector
     from tadp.runtime.openvino_backend import cpu_capabilities, openvino_available, openvino_bf16_supported
 
@@ -144,8 +194,10 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
     not_run = {} if bf16 or not openvino else {
         "openvino bf16": f"this CPU has no bf16 units (OpenVINO's capabilities: {', '.join(cpu_capabilities())})"}
     files = {k: Path(v) for k, v in files.items()}
-    val_dir = Path(val_dir)
-    names = sorted(p.stem for p in (val_dir / "velodyne").glob("*.bin"))[:val_frames]
+    splits = [Path(v) for v in ([val_dirs] if isinstance(val_dirs, (str, Path)) else val_dirs)]
+    _check_splits(splits)
+    val_dir = splits[0]
+    names = _frame_names(val_dir, val_frames)
     val = {n: read_points(val_dir / "velodyne" / f"{n}.bin") for n in names}
     real = {}
     if kitti_dir is not None:
@@ -160,6 +212,8 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
         row = {"file": combo.file, "runtime": combo.runtime, "precision": combo.precision, "name": combo.name,
                "ms_median": 1e3 * float(np.median(seconds)), "val": evaluate_frames(val_dir, val_pred, names,
                                                                                      class_names)}
+        if len(splits) > 1:
+            row["held_out"], row["pooled"] = _split_ap40(detector, splits, val_frames, val_pred)
         if real:
             real_pred, _ = _detect_all(detector, real)
             row["real"] = evaluate_frames(kitti_dir, real_pred, list(real), class_names)["recall"]
@@ -178,8 +232,9 @@ def compare_runtimes(files: dict[str, str | Path], val_dir: str | Path, kitti_di
                 row["jittered_reference_ap40"] = jittered_ap40(val_dir, ref_val, names, class_names,
                                                                row["box_noise"]["rms"])
         rows.append(row)
-    return {"val_dir": str(val_dir), "val_frames": len(names), "kitti_dir": str(kitti_dir) if real else None,
-            "threads": threads, "openvino": openvino, "rows": rows, "not_run": not_run}
+    return {"val_dir": str(val_dir), "val_frames": len(names), "held_out_dirs": [str(s) for s in splits],
+            "kitti_dir": str(kitti_dir) if real else None, "threads": threads, "openvino": openvino, "rows": rows,
+            "not_run": not_run}
 
 
 def to_markdown(report: dict) -> str:
@@ -200,6 +255,7 @@ def to_markdown(report: dict) -> str:
                "- | - | - |"))
     for combo, why in report.get("not_run", {}).items():
         lines += ["", f"Not run, `{combo}`: {why}."]
+    lines += _held_out_table(report)
     noisy = [r for r in report["rows"] if r.get("box_noise", {}).get("rms")]
     if noisy:
         lines += ["", "How far each combination moves the reference's boxes on the synthetic split (pairs matched at "
@@ -217,3 +273,28 @@ def to_markdown(report: dict) -> str:
                          f"{n['mean_iou_3d']:.3f} | "
                          + (f"{min(jittered):.2f}-{max(jittered):.2f} |" if jittered else "- |"))
     return "\n".join(lines)
+
+
+def _held_out_table(report: dict) -> list[str]:
+    """Car 3-D AP40 per held-out split, their mean and pooled, each with its delta from the reference's."""
+    rows = [r for r in report["rows"] if r.get("held_out")]
+    if not rows:
+        return []
+    reference = report["rows"][0]
+    ref_mean = float(np.mean([s["3d_AP40_moderate"] for s in reference["held_out"]]))
+    ref_pooled = reference["pooled"]["3d_AP40_moderate"]
+    splits = reference["held_out"]
+    lines = ["", f"Car 3D AP40 @0.7 moderate on each of {len(splits)} held-out synthetic splits (disjoint seeds; "
+                 f"{', '.join(str(s['frames']) for s in splits)} frames), their mean, and all "
+                 f"{reference['pooled']['frames']} frames pooled as one set; deltas against the reference's:", "",
+             "| file | runtime | precision | " + " | ".join(f"`{Path(s['dir']).name}`" for s in splits)
+             + " | mean | delta | pooled | delta |",
+             "|---|---|---|" + "---|" * (len(splits) + 4)]
+    for r in rows:
+        aps = [s["3d_AP40_moderate"] for s in r["held_out"]]
+        ref_aps = [s["3d_AP40_moderate"] for s in reference["held_out"]]
+        mean, pooled = float(np.mean(aps)), r["pooled"]["3d_AP40_moderate"]
+        cells = [f"{ap:.2f}" if r is reference else f"{ap:.2f} ({ap - ref:+.2f})" for ap, ref in zip(aps, ref_aps)]
+        lines.append(f"| {r['file']} | {r['runtime']} | {r['precision']} | " + " | ".join(cells)
+                     + f" | {mean:.2f} | {mean - ref_mean:+.2f} | {pooled:.2f} | {pooled - ref_pooled:+.2f} |")
+    return lines

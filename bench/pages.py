@@ -213,8 +213,9 @@ def model_card(runs: Path, kitti_dir: Path, onnx_path: Path, checkpoint: Path | 
                      f"{'yes' if c['found'] else 'no'} | {score} |")
     lines += ["", "## Runtimes and precisions", "", accuracy_markdown(accuracy), "",
               "## Reproduce", "",
-              f"`{CARD_COMMAND}` exports the file if needed, generates the synthetic split, runs `tadp detect` and "
-              "`tadp eval` on both sets and `tadp accuracy` over every runtime x precision, then writes this page "
+              f"`{CARD_COMMAND}` exports the file if needed, generates the synthetic splits, runs `tadp detect` and "
+              "`tadp eval` on the first and the real frames and `tadp accuracy` over every runtime x precision "
+              "(every split), then writes this page "
               "(`tadp card`). `make train` continues the committed run from its optimizer state; `make adapt` "
               "trains the fold models and calibrates the file (`tadp calibrate`).", ""]
     return "\n".join(lines)

@@ -26,7 +26,7 @@ from .geometry import bev_iou, iou_3d
 from .kitti import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, KittiObject, read_labels
 
 __all__ = ["FrameAnnotations", "evaluate", "evaluate_folders", "format_table", "MIN_OVERLAPS", "evaluate_frames",
-           "recall_summary"]
+           "evaluate_pooled", "recall_summary"]
 
 METRICS = ("bbox", "bev", "3d")
 NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}
@@ -361,17 +361,25 @@ def evaluate_frames(root: str | Path, predictions: dict, frames: list[str], clas
     """Evaluate LiDAR-frame predictions ``{frame: (boxes [M, 7], scores [M], labels [M])}`` against a
     KITTI-format folder's labels; returns Car (first class) BEV and 3-D AP40 at the strict overlap, Moderate, and
     the plain count of :func:`recall_summary` (``recall``: found, total, false positives)."""
+    return evaluate_pooled([(root, predictions, frames)], class_names)
+
+
+def evaluate_pooled(splits: list[tuple], class_names) -> dict:
+    """:func:`evaluate_frames` over several KITTI-format folders' frames taken as one set: ``splits`` is
+    ``[(root, predictions, frames)]``, each as :func:`evaluate_frames` takes them. One AP over the pooled frames,
+    not a mean of the folders' APs."""
     from .labels import lidar_predictions_to_objects
     from .kitti import Calibration
 
-    root = Path(root)
     gts, dts = [], []
-    for frame in frames:
-        calib = Calibration.from_file(root / "calib" / f"{frame}.txt")
-        boxes, scores, labels = predictions[frame]
-        gts.append(FrameAnnotations.from_objects(read_labels(root / "label_2" / f"{frame}.txt")))
-        dts.append(FrameAnnotations.from_objects(lidar_predictions_to_objects(boxes, scores, labels, class_names,
-                                                                              calib)))
+    for root, predictions, frames in splits:
+        root = Path(root)
+        for frame in frames:
+            calib = Calibration.from_file(root / "calib" / f"{frame}.txt")
+            boxes, scores, labels = predictions[frame]
+            gts.append(FrameAnnotations.from_objects(read_labels(root / "label_2" / f"{frame}.txt")))
+            dts.append(FrameAnnotations.from_objects(lidar_predictions_to_objects(boxes, scores, labels,
+                                                                                  class_names, calib)))
     cls = class_names[0]
     result = evaluate(gts, dts, (cls,))[cls]["strict"]
     recall = recall_summary(gts, dts, cls)

@@ -168,3 +168,22 @@ def test_export_refuses_calibration_frames_it_cannot_read_before_exporting(tmp_p
     with pytest.raises(SystemExit, match="add --precision int8"):
         main(["export", "--calibration-real", str(tmp_path), "--out", str(tmp_path / "a.onnx")])
     assert not (tmp_path / "a.onnx").exists()
+
+
+def test_accuracy_refuses_a_split_it_cannot_measure_before_detecting(tmp_path):
+    """A folder without frames, one without labels, and a split given twice (pooled, its frames would count
+    twice): each refused by name, no report written."""
+    from tadp.cli import main
+    from tadp.models.training.synth import write_dataset
+
+    split = write_dataset(tmp_path / "split", 1, seed=900_000, progress=False)
+    unlabelled = tmp_path / "unlabelled"
+    (unlabelled / "velodyne").mkdir(parents=True)
+    (unlabelled / "velodyne" / "000000.bin").write_bytes((split / "velodyne" / "000000.bin").read_bytes())
+    out = tmp_path / "accuracy.json"
+    for vals, why in (([tmp_path / "empty"], "has no frames"), ([split, unlabelled], "has no labels"),
+                      ([split, tmp_path / "split" / ".." / "split"], "is given twice")):
+        argv = ["accuracy", "--json", str(out)] + [a for v in vals for a in ("--val", str(v))]
+        with pytest.raises(SystemExit, match=why):
+            main(argv)
+    assert not out.exists()

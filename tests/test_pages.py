@@ -101,9 +101,11 @@ def card_runs(kitti_dir, tmp_path_factory):
     for name in ("val-eval.json", "kitti-eval.json"):
         main(["eval", "--gt", str(kitti_dir), "--pred", str(predictions), "--json", str(runs / name)])
     real = {"found": 1, "total": 1, "false_positives": 0, "min_iou": 0.5}
+    held_out = [{"dir": f"runs/synth/{name}", "frames": 7, "3d_AP40_moderate": 90.0} for name in ("val", "held-out")]
     row = {"file": "f32", "runtime": "onnxruntime", "precision": "f32", "name": "f32 onnxruntime f32",
            "ms_median": 100.0, "val": {"3d_AP40_moderate": 90.0}, "real": real, "val_matched": [1, 1],
-           "real_matched": [1, 1], "ap40_3d_delta": 0.0}
+           "real_matched": [1, 1], "ap40_3d_delta": 0.0, "held_out": held_out,
+           "pooled": {"frames": 14, "3d_AP40_moderate": 90.0}}
     # A second combination, with how far it moves the reference's boxes.
     rms = dict.fromkeys(("x", "y", "z", "l", "w", "h", "yaw", "score"), 0.01)
     int8 = dict(row, file="int8", name="int8 onnxruntime f32", box_noise={"pairs": 1, "rms": rms, "mean_iou_3d": 0.97},

@@ -352,24 +352,32 @@ def test_box_noise_by_hand():
     assert box_noise(reference, [(np.zeros((0, 7)), np.zeros(0), np.zeros(0, np.int64))] * 2)["pairs"] == 0
 
 
+def _labels_as_detections(root, frames, rank: int = 0) -> dict:
+    """A generated split's cars as detections, in the LiDAR frame, each with its own score (``rank`` shifts
+    them, so two splits' scores interleave when pooled)."""
+    from tadp.core.kitti import Calibration, camera_to_lidar_boxes, read_labels
+
+    predictions = {}
+    for frame in frames:
+        cars = [o for o in read_labels(root / "label_2" / f"{frame}.txt") if o.type == "Car"]
+        calib = Calibration.from_file(root / "calib" / f"{frame}.txt")
+        boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in cars]), calib).astype(np.float32)
+        scores = (0.99 - 0.01 * np.arange(len(boxes)) - 0.001 * (len(predictions) + rank)).astype(np.float32)
+        predictions[frame] = (boxes, scores, np.zeros(len(boxes), np.int64))
+    return predictions
+
+
 def test_jittered_ap40_moves_the_boxes_only(tmp_path):
     """A generated split's labels as detections (distinct scores): unmoved they score what the evaluator gives
     them; moved by 0.3 m of noise per parameter their 3-D IoU falls under 0.7 and so does the AP; the same seeds
     give the same figures, and the caller's boxes stay where they were."""
     from tadp.bench.accuracy import BOX_PARAMETERS, jittered_ap40
     from tadp.core.evaluation import evaluate_frames
-    from tadp.core.kitti import Calibration, camera_to_lidar_boxes, read_labels
     from tadp.models.training.synth import write_dataset
 
     write_dataset(tmp_path, 4, seed=900_000, progress=False)
     frames = sorted(p.stem for p in (tmp_path / "label_2").glob("*.txt"))
-    predictions = {}
-    for frame in frames:
-        cars = [o for o in read_labels(tmp_path / "label_2" / f"{frame}.txt") if o.type == "Car"]
-        calib = Calibration.from_file(tmp_path / "calib" / f"{frame}.txt")
-        boxes = camera_to_lidar_boxes(np.array([o.camera_box for o in cars]), calib).astype(np.float32)
-        scores = (0.99 - 0.01 * np.arange(len(boxes)) - 0.001 * len(predictions)).astype(np.float32)
-        predictions[frame] = (boxes, scores, np.zeros(len(boxes), np.int64))
+    predictions = _labels_as_detections(tmp_path, frames)
     given = {frame: boxes.copy() for frame, (boxes, _, _) in predictions.items()}
     exact = evaluate_frames(tmp_path, predictions, frames, ("Car",))["3d_AP40_moderate"]
     still = jittered_ap40(tmp_path, predictions, frames, ("Car",), dict.fromkeys(BOX_PARAMETERS, 0.0), seeds=2)
@@ -378,3 +386,62 @@ def test_jittered_ap40_moves_the_boxes_only(tmp_path):
     assert all(ap < exact - 20 for ap in moved)
     assert jittered_ap40(tmp_path, predictions, frames, ("Car",), dict.fromkeys(BOX_PARAMETERS, 0.3), seeds=2) == moved
     assert all(np.array_equal(predictions[f][0], given[f]) for f in frames)
+
+
+def test_pooled_splits_evaluate_as_one_folder(tmp_path):
+    """Two generated splits whose frames share names, one with its detections moved off by a few decimetres:
+    pooled, they give what one folder holding every frame (renamed apart, copied on disk) gives, which is neither
+    split's AP nor their mean."""
+    import shutil
+
+    from tadp.core.evaluation import evaluate_frames, evaluate_pooled
+    from tadp.models.training.synth import write_dataset
+
+    parts = []
+    for k, seed in enumerate((900_000, 910_000)):
+        root = write_dataset(tmp_path / f"split{k}", 3, seed=seed, progress=False)
+        frames = sorted(p.stem for p in (root / "label_2").glob("*.txt"))
+        predictions = _labels_as_detections(root, frames, rank=5 * k)
+        if k:
+            rng = np.random.default_rng(0)
+            for boxes, _, _ in predictions.values():
+                boxes[:, :3] += rng.normal(size=(len(boxes), 3)).astype(np.float32) * 0.25
+        parts.append((root, predictions, frames))
+    merged, merged_predictions = tmp_path / "merged", {}
+    for sub in ("velodyne", "label_2", "calib"):
+        (merged / sub).mkdir(parents=True)
+    for k, (root, predictions, frames) in enumerate(parts):
+        for frame in frames:
+            name = f"{100 * k + int(frame):06d}"
+            for sub, suffix in (("velodyne", ".bin"), ("label_2", ".txt"), ("calib", ".txt")):
+                shutil.copy(root / sub / f"{frame}{suffix}", merged / sub / f"{name}{suffix}")
+            merged_predictions[name] = predictions[frame]
+    pooled = evaluate_pooled(parts, ("Car",))
+    one = evaluate_frames(merged, merged_predictions, sorted(merged_predictions), ("Car",))
+    assert pooled["3d_AP40_moderate"] == pytest.approx(one["3d_AP40_moderate"])
+    assert pooled["recall"] == one["recall"]
+    each = [evaluate_frames(*part, ("Car",))["3d_AP40_moderate"] for part in parts]
+    assert each[0] > each[1] + 10  # the moved split loses boxes at IoU 0.7
+    assert all(abs(pooled["3d_AP40_moderate"] - v) > 1 for v in [*each, float(np.mean(each))])
+
+
+def test_held_out_table_by_hand():
+    """The table of further held-out splits: each split's AP40 with its delta, the mean's and the pooled delta
+    against the reference's (the first row)."""
+    from tadp.bench.accuracy import to_markdown
+
+    def row(file, aps, pooled):
+        return {"file": file, "runtime": "onnxruntime", "precision": "f32", "ms_median": 1.0,
+                "val": {"3d_AP40_moderate": aps[0]}, "val_matched": [1, 1], "ap40_3d_delta": 0.0,
+                "held_out": [{"dir": f"runs/synth/s{i}", "frames": 200, "3d_AP40_moderate": ap}
+                             for i, ap in enumerate(aps)],
+                "pooled": {"frames": 400, "3d_AP40_moderate": pooled}}
+
+    report = {"val_dir": "runs/synth/s0", "val_frames": 200, "kitti_dir": None, "threads": 2,
+              "rows": [row("f32", [91.0, 93.0], 92.5), row("int8", [89.0, 93.5], 92.0)]}
+    lines = [line for line in to_markdown(report).splitlines() if line.startswith("| int8")]
+    assert lines[-1] == "| int8 | onnxruntime | f32 | 89.00 (-2.00) | 93.50 (+0.50) | 91.25 | -0.75 | 92.00 | -0.50 |"
+    assert "on each of 2 held-out synthetic splits" in to_markdown(report)
+    report["rows"] = [{k: v for k, v in r.items() if k not in ("held_out", "pooled")} for r in report["rows"]]
+    assert "held-out synthetic splits" not in to_markdown(report)
+

@@ -180,11 +180,14 @@ def _accuracy(args: argparse.Namespace) -> int:
     import json
     import os
 
-    from tadp.bench.accuracy import compare_runtimes, to_markdown
+    from tadp.bench.accuracy import SplitError, compare_runtimes, to_markdown
 
     files = {"f32": args.onnx} | ({"int8": args.int8} if args.int8 else {})
     kitti = args.kitti or os.environ.get("TADP_KITTI_DIR") or None
-    report = compare_runtimes(files, args.val, kitti, val_frames=args.val_frames, threads=args.threads)
+    try:
+        report = compare_runtimes(files, args.val, kitti, val_frames=args.val_frames, threads=args.threads)
+    except SplitError as error:
+        raise SystemExit(f"tadp accuracy: {error}") from None
     markdown = to_markdown(report)
     print(markdown)
     write_reports((args.json, json.dumps(report, indent=1)), (args.markdown, markdown + "\n"))
@@ -286,8 +289,10 @@ def register(commands) -> None:
         "accuracy", help="every runtime x precision against float32 onnxruntime: boxes matched, AP40, real recall")
     accuracy.add_argument("--onnx", default=DEFAULT_ONNX, help="the float32 file (the reference)")
     accuracy.add_argument("--int8", default=None, help="its int8 file (tadp export --precision int8)")
-    accuracy.add_argument("--val", required=True, help="held-out synthetic split (KITTI format)")
-    accuracy.add_argument("--val-frames", type=int, default=None, help="its first N frames (default: all)")
+    accuracy.add_argument("--val", required=True, action="append", metavar="DIR",
+                          help="held-out synthetic split (KITTI format); repeat it for further splits of disjoint "
+                               "seeds: the first gets every figure, and each its AP40, with their mean and pooled")
+    accuracy.add_argument("--val-frames", type=int, default=None, help="the first N frames of each (default: all)")
     accuracy.add_argument("--kitti", default=None, help="real frames for the recall (default: $TADP_KITTI_DIR)")
     accuracy.add_argument("--threads", type=int, default=2)
     accuracy.add_argument("--json", default=None)
