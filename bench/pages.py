@@ -76,7 +76,8 @@ def performance_page(reports: list[dict], stamp: dict) -> str:
     lines = ["# Performance", "", stamp_line(stamp), "",
              "What each figure is: medians of repeated runs on the real KITTI frames and on the largest frame cut "
              "to growing radii; onnxruntime against PyTorch eager and spconv, per stage; the executed GFLOP per "
-             "stage against the fp32 GEMM peak measured on this machine in the same run; the presets, then OpenPCDet's "
+             "stage against the fp32 and int8 GEMM peaks measured on this machine in the same run; each file x runtime x "
+             "precision end to end, and its boxes before NMS against the float32 file's; the presets, then OpenPCDet's "
              "own configs where they are beside the checkout (a user's model: `tadp bench --openpcdet-config "
              f"CFG=CKPT`). On another CPU the figures differ: run `{PERFORMANCE_COMMAND}` there.", "",
              "## Machine", "",

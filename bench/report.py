@@ -113,7 +113,30 @@ def _runtimes(report: dict) -> list[str]:
         lines.append(f"| {cloud} | " + " | ".join(cells) + " |")
     for combo, why in report.get("runtimes_unavailable", {}).items():
         lines += ["", f"Not timed, `{combo}`: {why}"]
-    return lines + _arithmetic_rates(report, combos, clouds)
+    return lines + _pre_nms_agreement(report) + _arithmetic_rates(report, combos, clouds)
+
+
+def _pre_nms_agreement(report: dict) -> list[str]:
+    """How far each combination's boxes before NMS are from the float32 file's in onnxruntime, on the frames."""
+    from .runtimes import PRE_NMS_TOP
+
+    agreement = report.get("pre_nms_agreement") or {}
+    if not agreement:
+        return []
+    if not any(a["total"] for a in agreement.values()):
+        return ["", "Boxes before NMS against the float32 file in onnxruntime: none to compare, the float32 file "
+                    "scores no box above its score threshold on these clouds" + (" (untrained weights)" if not
+                                                                              report.get("checkpoint") else "") + "."]
+    lines = ["", f"Boxes before NMS against the float32 file in onnxruntime, over the same clouds: its {PRE_NMS_TOP} "
+                 f"best-scored boxes per cloud, each matched one to one with one of the combination's "
+                 f"{2 * PRE_NMS_TOP} best at BEV IoU >= 0.5 and the same class; score differences over the "
+                 "matched pairs:", "", "| combination | boxes matched | worst score difference | mean score difference |",
+             "|---|---|---|---|"]
+    for combo, a in agreement.items():
+        worst, mean = a["worst_score_difference"], a["mean_score_difference"]
+        lines.append(f"| {combo} | {a['matched']}/{a['total']} ({100 * a['matched'] / max(a['total'], 1):.1f}%) | "
+                     + (f"{worst:.4f} | {mean:.4f} |" if worst is not None else "- | - |"))
+    return lines
 
 
 def _arithmetic_rates(report: dict, combos: dict, clouds: list[str]) -> list[str]:

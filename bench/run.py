@@ -187,7 +187,8 @@ def _runtime_timings(report: dict, files: dict, profiling: str, clouds: dict, fr
             from tadp.runtime.openvino_backend import openvino_available
 
             timed = {k: v for k, v in files.items() if k in ("f32", "int8")}
-            report["runtimes"], unavailable = pool.submit(runtime_worker, timed, frames, threads, repeat).result()
+            report["runtimes"], unavailable, report["pre_nms_agreement"] = pool.submit(
+                runtime_worker, timed, frames, threads, repeat).result()
             if unavailable:
                 report["runtimes_unavailable"] = unavailable
             if openvino_available():

@@ -100,6 +100,15 @@ def test_quick_benchmark(kitti_dir):
     assert "Executed arithmetic rate" in table
     assert f"{rate:.0f} ({100 * rate / report['int8_gemm_peak_gops']:.0f}%)" in table
     assert ("openvino bf16 ms" in table) == openvino_bf16_supported()
+    # Every other combination's boxes before NMS held against the float32 file's in onnxruntime (the figures on a
+    # trained model: test_runtimes.py); the untrained tiny model scores none above its threshold, and says so.
+    agreement = report["pre_nms_agreement"]
+    assert set(agreement) == set(report["runtimes"]) - {"f32 onnxruntime f32"}
+    assert all(a["matched"] <= a["total"] for a in agreement.values())
+    if not any(a["total"] for a in agreement.values()):
+        assert "none to compare, the float32 file scores no box above its score threshold" in table
+    else:
+        assert "Boxes before NMS against the float32 file in onnxruntime, over the same clouds" in table
 
 
 OPENPCDET_CFGS = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openpcdet" / "cfgs" / "kitti_models"
@@ -124,12 +133,36 @@ def test_openpcdet_config_benchmark(kitti_dir):
     assert all(ms["KITTI 000008"] > 0 for ms in report["runtimes"].values())
     table = to_markdown(report)
     assert "OpenPCDet config `pointpillar.yaml` (untrained weights: timing only)" in table
+    # Its int8 file's boxes before NMS against its float32 file's, the issue's report for a user's model.
+    assert "int8 onnxruntime f32" in report["pre_nms_agreement"] and "Boxes before NMS" in table
     if openvino_available():
         int8_stages = report["openvino_int8_stages"]["stage_ms"]["KITTI 000008"]
         assert int8_stages["neck"] > 0 and "The dense network" in table
     with pytest.raises(ValueError, match="5 point columns"):
         openpcdet_benchmark(OPENPCDET_CFGS.parent / "nuscenes_models" / "cbgs_voxel0075_res3d_centerpoint.yaml",
                             None, frames)
+
+
+def test_pre_nms_agreement_by_hand():
+    """The reference's best boxes per frame, each matched once among the other's twice as many best, at BEV IoU
+    >= 0.5 and the same class; the absolute score differences of the pairs."""
+    from tadp.bench.runtimes import pre_nms_agreement
+
+    def frame(xs, scores, labels):
+        boxes = np.array([[x, 0, -1, 4, 2, 1.5, 0] for x in xs], np.float32)
+        return boxes, np.array(scores, np.float32), np.array(labels, np.int64)
+
+    # Top 3 of the reference: x = 0 (found 0.2 m off, 0.05 lower), x = 10 (the other's is 3 m off: BEV IoU 1/7)
+    # and x = 20 (the other's is another class); x = 30 scores too low to count.
+    reference = frame([0, 10, 20, 30], [0.9, 0.8, 0.7, 0.1], [0, 0, 0, 0])
+    other = frame([0.2, 13, 20, 30], [0.85, 0.8, 0.75, 0.99], [0, 0, 1, 0])
+    a = pre_nms_agreement([reference], [other], top=3)
+    assert (a["matched"], a["total"]) == (1, 3) and a["worst_score_difference"] == pytest.approx(0.05)
+    # top 1: the other's two best (x = 30, 0.2) still hold x = 0; ranked third, it is not looked for.
+    assert pre_nms_agreement([reference], [other], top=1)["matched"] == 1
+    late = frame([30, 40, 0], [0.99, 0.98, 0.5], [0, 0, 0])
+    b = pre_nms_agreement([reference], [late], top=1)
+    assert (b["matched"], b["total"], b["worst_score_difference"]) == (0, 1, None)
 
 
 def test_both_gemm_forms_compute_the_sparse_convolution():

@@ -273,6 +273,25 @@ def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):
     assert len(Detector(path, threads=2).detect(np.zeros((0, 4), np.float32)).array) == 0
 
 
+def test_boxes_before_nms_against_float32(shipped_onnx, shipped_int8, kitti_dir):
+    """What ``make bench`` reports per combination on a trained model: the float32 file's boxes before NMS on
+    the real frames, found by OpenVINO f32 with the same scores (to float rounding) and by the int8 file, each at
+    BEV IoU >= 0.5 with its score within the int8 gate's 0.05."""
+    from tadp.bench.runtimes import pre_nms_agreement
+
+    fp32_path, _ = shipped_onnx
+    path, _ = shipped_int8
+    clouds = _frames(kitti_dir)
+    reference = [Detector(fp32_path, threads=2).raw(points) for points in clouds.values()]
+    int8 = pre_nms_agreement(reference, [Detector(path, threads=2).raw(points) for points in clouds.values()])
+    assert int8["total"] >= 20 and int8["matched"] == int8["total"], int8
+    assert 0 < int8["worst_score_difference"] < 0.05
+    if openvino_available():
+        openvino = Detector(fp32_path, threads=2, runtime="openvino", precision="f32")
+        same = pre_nms_agreement(reference, [openvino.raw(points) for points in clouds.values()])
+        assert same["matched"] == same["total"] == int8["total"] and same["worst_score_difference"] < 1e-4
+
+
 def test_int8_file_passes_the_int8_parity_gate(shipped_onnx, shipped_int8, kitti_dir, tmp_path):
     """``tadp parity`` on the whole-network int8 file against PyTorch on every real frame and the odd clouds:
     the int8 gate (its stages are not compared; the boxes the graph scores 0.3 or more found at BEV IoU >= 0.5,
