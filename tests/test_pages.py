@@ -49,9 +49,10 @@ def test_stamp_round_trip():
     assert read_stamp("Written by hand.") is None
 
 
-def _report(preset: str, service: bool = True) -> dict:
+def _report(preset: str, service: bool = True, boxes: int = 0) -> dict:
     """A benchmark report with every section :func:`tadp.bench.report.to_markdown` writes (the service's only
-    where it was measured: ``tadp bench`` serves the first preset's file alone)."""
+    where it was measured: ``tadp bench`` serves the first preset's file alone; boxes before NMS to compare only
+    for a trained model, ``boxes`` of them)."""
     stage = dict.fromkeys(STAGES, 1.0)
     cloud = {"points": 100, "voxels": 50, "onnx_ms": 10.0, "eager_ms": 20.0, "speedup_onnx_vs_eager": 2.0,
              "nms_ms": 0.5, "spconv_backbone_ms": 5.0, "ours_torch_backbone_1thread_ms": 6.0,
@@ -62,7 +63,10 @@ def _report(preset: str, service: bool = True) -> dict:
               "machine": {"cpu": "AMD EPYC", "cores": 2, "isa": ["avx2"]}, "clouds": {"KITTI 000008": cloud},
               "runtimes": {"f32 onnxruntime f32": {"KITTI 000008": 10.0}},
               "openvino_stages": {"f32": {"stage_ms": {"KITTI 000008": stage}}},
-              "openvino_int8_stages": {"stage_ms": {"KITTI 000008": stage}}, "int8_gemm_peak_gops": 400.0}
+              "openvino_int8_stages": {"stage_ms": {"KITTI 000008": stage}}, "int8_gemm_peak_gops": 400.0,
+              "pre_nms_agreement": {"int8 onnxruntime f32": {
+                  "matched": boxes, "total": boxes, "worst_score_difference": 0.01 if boxes else None,
+                  "mean_score_difference": 0.005 if boxes else None}}}
     if service:
         report["service"] = dict(clients, peak_rss_mb=300.0, mixed_rss_mb=[290.0], mixed_requests_per_round=8)
     return report
@@ -74,7 +78,8 @@ def test_performance_page_is_the_generators_output():
     presets = [h for h in headings(text) if h.startswith("## `")]
     openpcdet = [h for h in headings(text) if h.startswith("## OpenPCDet `")]
     assert presets, "the page names no preset"
-    reports = [_report(f"p{k}", service=k == 0) for k in range(len(presets))]
+    # The first preset is the shipped, trained one: its boxes before NMS are compared; the others are untrained.
+    reports = [_report(f"p{k}", service=k == 0, boxes=10 if k == 0 else 0) for k in range(len(presets))]
     reports += [dict(_report(f"c{k}", service=False), openpcdet_config=f"cfgs/c{k}.yaml") for k in range(len(openpcdet))]
     expected = performance_page(reports, STAMP)
     assert _structure(text) == _structure(expected)
