@@ -70,6 +70,7 @@ def headings(text: str) -> list[str]:
 
 def performance_page(reports: list[dict], stamp: dict) -> str:
     """``docs/performance.md`` from ``tadp bench``'s reports (one per preset)."""
+    from tadp.bench.peak import PEAK_SIZES
     from tadp.bench.report import peak_sources, to_markdown
 
     first = reports[0]
@@ -86,7 +87,8 @@ def performance_page(reports: list[dict], stamp: dict) -> str:
              f"- fp32 GEMM peak: {first['gemm_peak_gflops']:.0f} GFLOP/s"
              + peak_sources(first.get("gemm_peak_by_library_gflops"))
              + (f"; int8 GEMM peak (u8 x s8, 7-bit weights): {first['int8_gemm_peak_gops']:.0f} GOP/s"
-                + peak_sources(first.get("int8_gemm_peak_by_library_gops")) if "int8_gemm_peak_gops" in first else ""),
+                + peak_sources(first.get("int8_gemm_peak_by_library_gops")) if "int8_gemm_peak_gops" in first else "")
+             + f"; each library's fastest run of square products {', '.join(map(str, PEAK_SIZES))} on a side",
              f"- threads: {first['threads']}; medians of {first['repeat']} runs", ""]
     for report in reports:
         title = (f"OpenPCDet `{Path(report['openpcdet_config']).name}`" if "openpcdet_config" in report

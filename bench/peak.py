@@ -9,31 +9,41 @@ import numpy as np
 
 from tadp.core.timing import best_ms
 
-__all__ = ["gemm_peak", "gemm_peaks", "int8_gemm_peak", "int8_gemm_peaks", "int8_gemm_session"]
+__all__ = ["PEAK_SIZES", "gemm_peak", "gemm_peaks", "int8_gemm_peak", "int8_gemm_peaks", "int8_gemm_session"]
 
 
-def gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[str, float]:
-    """GFLOP/s of a ``size``-cubed float32 matmul on ``threads`` threads in each library that runs this project's
-    float arithmetic: torch, onnxruntime, and OpenVINO where it is installed; each the best of ``repeat`` runs
-    after two warm-ups. A peak is what the machine can reach, so the fastest run counts, not the median: on a
-    shared host a median caught in a slow spell put the yardstick below what the neck then achieved (one run here
-    measured 65 GFLOP/s, and the neck ran at 103). Several libraries, because one alone can miss the machine's
-    peak by half: on an AVX-512 AMD EPYC torch's matmul reached 179 GFLOP/s, onnxruntime's 313, OpenVINO's 383."""
+# The GEMM sizes a peak is measured at, the fastest counting: on a shared host a 2048-cubed matmul (48 MB of
+# operands) streams from memory its neighbours also use, and one run's 2048 yardstick (276 GFLOP/s) sat below what
+# OpenVINO's convolutions then ran at (330); the same library's 512-cubed matmul, its operands in cache, reached 365.
+PEAK_SIZES = (512, 1024, 2048)
+
+
+def gemm_peaks(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZES) -> dict[str, float]:
+    """GFLOP/s of a float32 matmul (``size`` cubed, for each of ``sizes``) on ``threads`` threads in each library
+    that runs this project's float arithmetic: torch, onnxruntime, and OpenVINO where it is installed; each library's
+    best of ``repeat`` runs after two warm-ups, at its best size. A peak is what the machine can reach, so the
+    fastest run counts, not the median: on a shared host a median caught in a slow spell put the yardstick below
+    what the neck then achieved (one run here measured 65 GFLOP/s, and the neck ran at 103). Several libraries,
+    because one alone can miss the machine's peak by half: on an AVX-512 AMD EPYC torch's matmul reached 179
+    GFLOP/s, onnxruntime's 313, OpenVINO's 383."""
     import torch
 
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    flop = 2 * size ** 3
-    peaks = {"torch": flop / (best_ms(lambda: a @ b, repeat, warmup=2) / 1e3) / 1e9}
-    model, feed = _float_gemm_graph(size)
+    from tadp.runtime.openvino_backend import openvino_available
     from tadp.runtime.session import create_session
 
-    session = create_session(model.SerializeToString(), threads)
-    peaks["onnxruntime"] = flop / (best_ms(lambda: session.run(None, feed), repeat, warmup=2) / 1e3) / 1e9
-    from tadp.runtime.openvino_backend import openvino_available
-
-    if openvino_available():
-        peaks["openvino"] = flop / (_openvino_best_ms(model, feed["a"], threads, repeat) / 1e3) / 1e9
+    torch.set_num_threads(threads)
+    peaks: dict[str, float] = {}
+    for size in sizes:
+        a, b = torch.randn(size, size), torch.randn(size, size)
+        flop = 2 * size ** 3
+        model, feed = _float_gemm_graph(size)
+        session = create_session(model.SerializeToString(), threads)
+        ms = {"torch": best_ms(lambda: a @ b, repeat, warmup=2),
+              "onnxruntime": best_ms(lambda: session.run(None, feed), repeat, warmup=2)}
+        if openvino_available():
+            ms["openvino"] = _openvino_best_ms(model, feed["a"], threads, repeat)
+        for library, t in ms.items():
+            peaks[library] = max(peaks.get(library, 0.0), flop / (t / 1e3) / 1e9)
     return peaks
 
 
@@ -49,9 +59,9 @@ def _openvino_best_ms(model, x: np.ndarray, threads: int, repeat: int) -> float:
     return best_ms(lambda: request.infer({0: x}), repeat, warmup=2)
 
 
-def gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
+def gemm_peak(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZES) -> float:
     """The best of :func:`gemm_peaks`: the machine's float32 GEMM peak, GFLOP/s."""
-    return max(gemm_peaks(threads, repeat, size).values())
+    return max(gemm_peaks(threads, repeat, sizes).values())
 
 
 def _float_gemm_graph(size: int):
@@ -98,26 +108,31 @@ def int8_gemm_session(k: int, n: int, weights: np.ndarray | None = None, threads
     return session, weights
 
 
-def int8_gemm_peaks(threads: int, repeat: int = 10, size: int = 2048) -> dict[str, float]:
-    """GOP/s (two operations per multiply-add, as GFLOP/s counts them) of a ``size``-cubed int8 GEMM on ``threads``
-    threads, each the best of ``repeat`` runs after two warm-ups, as :func:`gemm_peaks`: onnxruntime's
-    ``MatMulInteger`` (:func:`int8_gemm_session`), and where installed OpenVINO's int8 kernel as it runs the int8
-    files, a ``MatMul`` between a quantize-dequantize of the float input and dequantized 7-bit weights."""
-    session, weights = int8_gemm_session(size, size, threads=threads)
-    a = np.random.default_rng(1).integers(0, 256, (size, size), dtype=np.uint8)
-    op = 2 * size ** 3
-    peaks = {"onnxruntime": op / (best_ms(lambda: session.run(None, {"a": a}), repeat, warmup=2) / 1e3) / 1e9}
+def int8_gemm_peaks(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZES) -> dict[str, float]:
+    """GOP/s (two operations per multiply-add, as GFLOP/s counts them) of an int8 GEMM (``size`` cubed, for each of
+    ``sizes``) on ``threads`` threads, each library's best of ``repeat`` runs after two warm-ups at its best size,
+    as :func:`gemm_peaks`: onnxruntime's ``MatMulInteger`` (:func:`int8_gemm_session`), and where installed
+    OpenVINO's int8 kernel as it runs the int8 files, a ``MatMul`` between a quantize-dequantize of the float input
+    and dequantized 7-bit weights."""
     from tadp.runtime.openvino_backend import openvino_available
 
-    if openvino_available():
-        x = np.random.default_rng(2).uniform(-6, 6, (size, size)).astype(np.float32)
-        peaks["openvino"] = op / (_openvino_best_ms(_qdq_gemm_graph(weights), x, threads, repeat) / 1e3) / 1e9
+    peaks: dict[str, float] = {}
+    for size in sizes:
+        session, weights = int8_gemm_session(size, size, threads=threads)
+        a = np.random.default_rng(1).integers(0, 256, (size, size), dtype=np.uint8)
+        op = 2 * size ** 3
+        ms = {"onnxruntime": best_ms(lambda: session.run(None, {"a": a}), repeat, warmup=2)}
+        if openvino_available():
+            x = np.random.default_rng(2).uniform(-6, 6, (size, size)).astype(np.float32)
+            ms["openvino"] = _openvino_best_ms(_qdq_gemm_graph(weights), x, threads, repeat)
+        for library, t in ms.items():
+            peaks[library] = max(peaks.get(library, 0.0), op / (t / 1e3) / 1e9)
     return peaks
 
 
-def int8_gemm_peak(threads: int, repeat: int = 10, size: int = 2048) -> float:
+def int8_gemm_peak(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZES) -> float:
     """The best of :func:`int8_gemm_peaks`: the machine's int8 GEMM peak, GOP/s."""
-    return max(int8_gemm_peaks(threads, repeat, size).values())
+    return max(int8_gemm_peaks(threads, repeat, sizes).values())
 
 
 def _qdq_gemm_graph(weights: np.ndarray):

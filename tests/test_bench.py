@@ -326,7 +326,7 @@ def test_int8_gemm_yardstick_computes_the_exact_integer_product():
         (y,) = session.run(None, {"a": a})
         assert y.dtype == np.int32 and y.shape == (m, 19)
         np.testing.assert_array_equal(y, expected)
-    assert int8_gemm_peak(1, repeat=2, size=128) > 0.1
+    assert int8_gemm_peak(1, repeat=2, sizes=(128,)) > 0.1
     # OpenVINO's yardstick graph: the float input quantized to uint8, times the dequantized 7-bit weights.
     from tadp.bench.peak import _qdq_gemm_graph, int8_gemm_peaks
     from tadp.runtime.openvino_backend import openvino_available
@@ -336,7 +336,7 @@ def test_int8_gemm_yardstick_computes_the_exact_integer_product():
     (y,) = create_session(_qdq_gemm_graph(weights).SerializeToString(), 1).run(None, {"a": x})
     levels = np.clip(np.rint(x / np.float32(0.05)) + 128, 0, 255) - 128
     np.testing.assert_allclose(y, (levels * 0.05) @ (weights * 0.01), rtol=1e-5, atol=1e-4)
-    peaks = int8_gemm_peaks(1, repeat=2, size=128)
+    peaks = int8_gemm_peaks(1, repeat=2, sizes=(128,))
     assert set(peaks) == {"onnxruntime"} | ({"openvino"} if openvino_available() else set())
 
 
@@ -352,9 +352,21 @@ def test_float_gemm_yardstick_in_every_library():
     (y,) = create_session(model.SerializeToString(), 1).run(None, feed)
     weights = numpy_helper.to_array(model.graph.initializer[0])
     np.testing.assert_allclose(y, feed["a"].astype(np.float64) @ weights, rtol=1e-4, atol=1e-3)
-    peaks = gemm_peaks(1, repeat=2, size=128)
+    peaks = gemm_peaks(1, repeat=2, sizes=(128,))
     assert set(peaks) == {"torch", "onnxruntime"} | ({"openvino"} if openvino_available() else set())
-    assert all(v > 0.1 for v in peaks.values()) and gemm_peak(1, repeat=2, size=128) > 0.1
+    assert all(v > 0.1 for v in peaks.values()) and gemm_peak(1, repeat=2, sizes=(128,)) > 0.1
+
+
+def test_a_peak_is_each_librarys_best_size(monkeypatch):
+    """Every library times every size and keeps its fastest rate: with each product taking 1 ms whatever its size
+    (a stand-in clock), the largest size's rate is each library's peak, in both precisions."""
+    import tadp.bench.peak as peak
+
+    monkeypatch.setattr(peak, "best_ms", lambda fn, repeat, warmup=0: 1.0)
+    monkeypatch.setattr(peak, "_openvino_best_ms", lambda model, x, threads, repeat: 1.0)
+    rate = 2 * 96 ** 3 / 1e-3 / 1e9
+    assert all(v == pytest.approx(rate) for v in peak.gemm_peaks(1, sizes=(96, 32, 64)).values())
+    assert all(v == pytest.approx(rate) for v in peak.int8_gemm_peaks(1, sizes=(32, 96)).values())
 
 
 def test_run_peaks_are_shared_by_every_section():
