@@ -140,10 +140,11 @@ def _frame_names(split: Path, limit: int | None) -> list[str]:
     return sorted(p.stem for p in (split / "velodyne").glob("*.bin"))[:limit]
 
 
-def _split_ap40(detector, splits: list[Path], limit: int | None, first: dict) -> tuple[list[dict], dict]:
+def _split_ap40(detector, splits: list[Path], limit: int | None, first: dict,
+                first_ap40: float) -> tuple[list[dict], dict]:
     """Per split ``{"dir", "frames", "3d_AP40_moderate"}`` and the pooled ``{"frames", "3d_AP40_moderate"}``;
-    ``first``: the predictions on ``splits[0]``, already made. The other splits are read a frame at a time: a
-    thousand full sweeps do not fit in memory at once."""
+    ``first``, ``first_ap40``: the predictions on ``splits[0]`` and their AP40, already made. The other splits are
+    read a frame at a time: a thousand full sweeps do not fit in memory at once."""
     class_names = detector.post.class_names
     parts = [(splits[0], first, _frame_names(splits[0], limit))]
     for split in splits[1:]:
@@ -153,8 +154,9 @@ def _split_ap40(detector, splits: list[Path], limit: int | None, first: dict) ->
             predictions[name] = (result.array, result.scores, result.labels)
         parts.append((split, predictions, names))
     per_split = [{"dir": str(split), "frames": len(names),
-                  "3d_AP40_moderate": evaluate_frames(split, predictions, names, class_names)["3d_AP40_moderate"]}
-                 for split, predictions, names in parts]
+                  "3d_AP40_moderate": first_ap40 if k == 0 else
+                  evaluate_frames(split, predictions, names, class_names)["3d_AP40_moderate"]}
+                 for k, (split, predictions, names) in enumerate(parts)]
     pooled = {"frames": sum(len(names) for _, _, names in parts),
               "3d_AP40_moderate": evaluate_pooled(parts, class_names)["3d_AP40_moderate"]}
     return per_split, pooled
@@ -213,7 +215,8 @@ def compare_runtimes(files: dict[str, str | Path], val_dirs: str | Path | list, 
                "ms_median": 1e3 * float(np.median(seconds)), "val": evaluate_frames(val_dir, val_pred, names,
                                                                                      class_names)}
         if len(splits) > 1:
-            row["held_out"], row["pooled"] = _split_ap40(detector, splits, val_frames, val_pred)
+            row["held_out"], row["pooled"] = _split_ap40(detector, splits, val_frames, val_pred,
+                                                         row["val"]["3d_AP40_moderate"])
         if real:
             real_pred, _ = _detect_all(detector, real)
             row["real"] = evaluate_frames(kitti_dir, real_pred, list(real), class_names)["recall"]

@@ -32,18 +32,27 @@ def gemm_peaks(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZ
     from tadp.runtime.session import create_session
 
     torch.set_num_threads(threads)
-    peaks: dict[str, float] = {}
-    for size in sizes:
+
+    def timings(size: int) -> dict[str, float]:
         a, b = torch.randn(size, size), torch.randn(size, size)
-        flop = 2 * size ** 3
         model, feed = _float_gemm_graph(size)
         session = create_session(model.SerializeToString(), threads)
         ms = {"torch": best_ms(lambda: a @ b, repeat, warmup=2),
               "onnxruntime": best_ms(lambda: session.run(None, feed), repeat, warmup=2)}
         if openvino_available():
             ms["openvino"] = _openvino_best_ms(model, feed["a"], threads, repeat)
-        for library, t in ms.items():
-            peaks[library] = max(peaks.get(library, 0.0), flop / (t / 1e3) / 1e9)
+        return ms
+
+    return _fastest_rates(sizes, timings)
+
+
+def _fastest_rates(sizes: tuple[int, ...], timings) -> dict[str, float]:
+    """Each library's best rate (G operations per second, two per multiply-add) over square products of ``sizes``;
+    ``timings(size)`` gives each library's fastest ms at that size."""
+    peaks: dict[str, float] = {}
+    for size in sizes:
+        for library, ms in timings(size).items():
+            peaks[library] = max(peaks.get(library, 0.0), 2 * size ** 3 / (ms / 1e3) / 1e9)
     return peaks
 
 
@@ -116,18 +125,16 @@ def int8_gemm_peaks(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEA
     and dequantized 7-bit weights."""
     from tadp.runtime.openvino_backend import openvino_available
 
-    peaks: dict[str, float] = {}
-    for size in sizes:
+    def timings(size: int) -> dict[str, float]:
         session, weights = int8_gemm_session(size, size, threads=threads)
         a = np.random.default_rng(1).integers(0, 256, (size, size), dtype=np.uint8)
-        op = 2 * size ** 3
         ms = {"onnxruntime": best_ms(lambda: session.run(None, {"a": a}), repeat, warmup=2)}
         if openvino_available():
             x = np.random.default_rng(2).uniform(-6, 6, (size, size)).astype(np.float32)
             ms["openvino"] = _openvino_best_ms(_qdq_gemm_graph(weights), x, threads, repeat)
-        for library, t in ms.items():
-            peaks[library] = max(peaks.get(library, 0.0), op / (t / 1e3) / 1e9)
-    return peaks
+        return ms
+
+    return _fastest_rates(sizes, timings)
 
 
 def int8_gemm_peak(threads: int, repeat: int = 10, sizes: tuple[int, ...] = PEAK_SIZES) -> float:
