@@ -8,7 +8,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 __all__ = ["uniform_initializers_to_ops", "drop_index_casts", "squeeze_nonzero_directly",
-           "fold_constant_reshapes", "fold_scales_into_matmul_weights"]
+           "fold_constant_reshapes", "fold_scales_into_matmul_weights", "matmul_bias_to_gemm"]
 
 # Operators whose second input is an index tensor that ONNX allows to be int32 or int64.
 _INT32_INDEX_OPS = {"Gather", "GatherElements", "ScatterElements"}
@@ -232,3 +232,54 @@ def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:
     for init in unused:
         graph.initializer.remove(init)
     return len(removed)
+
+
+def matmul_bias_to_gemm(model: onnx.ModelProto) -> int:
+    """Rewrite ``Add(MatMul(x, W), b)``, with ``x`` of rank 2, ``W [K, C]`` and ``b [C]`` (or ``[1, C]``) both
+    constant, as ``Gemm(x, W, b)``. Returns how many pairs were rewritten.
+
+    The same sum in one operator. It matters to the int8 file: quantized, a MatMul and its bias Add are a
+    ``QLinearMatMul`` that rounds the product to uint8 and a ``QLinearAdd`` that adds the bias and rounds again,
+    broadcast over a short row (0.9 ms for 27k x 8 on the shipped preset's first level); a Gemm takes the bias in
+    int32 inside the product (onnxruntime's ``QGemm``), one rounding and no second pass. Float32 onnxruntime fuses
+    the pair into a Gemm already. A MatMul whose output anything else reads is left alone."""
+    graph = model.graph
+    initializers = {init.name: init for init in graph.initializer}
+    outputs = {o.name for o in graph.output}
+    readers, producer = _readers_and_producers(graph)
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True).graph
+    rank = {v.name: len(v.type.tensor_type.shape.dim) for v in (*inferred.value_info, *inferred.input)
+            if v.type.tensor_type.HasField("shape")}
+    rewritten, reshaped = [], set()
+    for node in list(graph.node):
+        if node.op_type != "Add":
+            continue
+        for position in (0, 1):
+            matmul = producer.get(node.input[position])
+            bias = initializers.get(node.input[1 - position])
+            if (matmul is None or matmul.op_type != "MatMul" or bias is None or matmul.input[1] not in initializers
+                    or rank.get(matmul.input[0]) != 2):
+                continue
+            weight, shift = initializers[matmul.input[1]], numpy_helper.to_array(bias)
+            if (len(weight.dims) != 2 or weight.data_type != TensorProto.FLOAT or shift.dtype != np.float32
+                    or shift.shape not in ((weight.dims[1],), (1, weight.dims[1]))):
+                continue
+            if matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+                continue
+            name = bias.name if shift.ndim == 1 else f"{bias.name}__as_vector"
+            if shift.ndim != 1 and name not in initializers:
+                initializers[name] = numpy_helper.from_array(shift.reshape(-1), name)
+                graph.initializer.append(initializers[name])
+                reshaped.add(bias.name)
+            gemm = helper.make_node("Gemm", [matmul.input[0], matmul.input[1], name], [node.output[0]],
+                                    name=matmul.name)  # the float32 file's name, which metadata quotes
+            index = list(graph.node).index(matmul)
+            graph.node.remove(matmul)
+            graph.node.remove(node)
+            graph.node.insert(index, gemm)
+            rewritten.append(gemm)
+            break
+    used = {name for node in graph.node for name in node.input}
+    for init in [init for init in graph.initializer if init.name in reshaped and init.name not in used]:
+        graph.initializer.remove(init)
+    return len(rewritten)

@@ -1,7 +1,8 @@
 """Int8 from the float32 file: static QDQ quantization of the arithmetic, the integer plumbing left exact.
 
 onnxruntime's quantizer inserts standard ``QuantizeLinear`` / ``DequantizeLinear`` pairs around the operators
-that do the arithmetic (Conv, ConvTranspose, MatMul: the dense 2-D network and the sparse gather-GEMMs): int8
+that do the arithmetic (Conv, ConvTranspose, and MatMul or Gemm: the dense 2-D network and the sparse
+gather-GEMMs, each of which it reads with its bias as one Gemm, ``graph_passes.matmul_bias_to_gemm``): int8
 per-channel symmetric weights, uint8 activations whose ranges come from calibration frames. Everything else (the
 voxelizer, the index maps, top-K decoding: integer and indexing ops) keeps its dtype, so the sites, neighbours
 and anchors of the int8 file are exactly those of the float32 file. onnxruntime and OpenVINO both read the
@@ -36,6 +37,7 @@ from onnx import TensorProto
 
 from tadp.core.precision import canonical_precision
 
+from .graph_passes import matmul_bias_to_gemm
 from .onnx_export import STANDARD_DOMAINS, ExportError, file_sha256, save_checked
 
 __all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "DEFAULT_METHOD", "MAX_SPREAD", "QUANTIZED_OPS", "SCOPES",
@@ -43,10 +45,11 @@ __all__ = ["CALIBRATION_SEED", "CALIBRATION_METHODS", "DEFAULT_METHOD", "MAX_SPR
            "quantize_int8", "range_spread", "real_calibration_clouds"]
 
 CALIBRATION_SEED = 500_000  # training uses seeds 0.., validation 100000..; calibration its own range
-QUANTIZED_OPS = ("Conv", "ConvTranspose", "MatMul")
-# What int8 covers: "all", every Conv, ConvTranspose and MatMul but the float-kept ones (float_kept_nodes);
-# "sparse", the sparse backbone's gather-GEMMs only.
-SCOPES = {"all": QUANTIZED_OPS, "sparse": ("MatMul",)}
+QUANTIZED_OPS = ("Conv", "ConvTranspose", "MatMul", "Gemm")
+# What int8 covers: "all", every Conv, ConvTranspose, MatMul and Gemm but the float-kept ones (float_kept_nodes);
+# "sparse", the sparse backbone's gather-GEMMs only. The quantizer sees each sparse GEMM and its bias as one Gemm
+# (matmul_bias_to_gemm).
+SCOPES = {"all": QUANTIZED_OPS, "sparse": ("MatMul", "Gemm")}
 # Activation ranges over the calibration frames: "minmax", the extremes of all of them; "moving-average", the
 # mean of each frame's extremes; "percentile", the 99.999th percentile of |x| pooled over the frames; "entropy",
 # the clipping that keeps the int8 histogram closest (KL divergence) to the float one.
@@ -267,26 +270,31 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     props = {p.key: p.value for p in source.metadata_props}
     if canonical_precision(props.get("tadp.precision", "f32")) != "f32":
         raise ExportError(f"{fp32_path} is already {props['tadp.precision']}; quantize the float32 export")
-    ranges, maxima = activation_ranges(fp32_path, clouds, method)
-    kept = float_kept_nodes(source, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
-    arithmetic = [n for n in source.graph.node if n.op_type in operators and n.name not in kept]
-    movement = _movement_into(source, arithmetic)
-    if elementwise:
-        movement += _elementwise_region(source, {n.name for n in arithmetic + movement})
-    overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
-                 for name, (lo, hi) in ranges.items()}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as scratch:
+        # The float graph the quantizer reads: the float32 file with each sparse GEMM and its bias one Gemm.
+        graph = onnx.load(str(fp32_path))
+        matmul_bias_to_gemm(graph)
+        fused = Path(scratch) / "float32.onnx"
+        onnx.save(graph, str(fused))
+        ranges, maxima = activation_ranges(fused, clouds, method)
+        kept = float_kept_nodes(graph, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
+        arithmetic = [n for n in graph.graph.node if n.op_type in operators and n.name not in kept]
+        movement = _movement_into(graph, arithmetic)
+        if elementwise:
+            movement += _elementwise_region(graph, {n.name for n in arithmetic + movement})
+        overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
+                     for name, (lo, hi) in ranges.items()}
         staged = Path(scratch) / "int8.onnx"
         # The ranges come from activation_ranges (overrides); the quantizer's own pass over one frame only
         # lists the tensors.
         quantize_static(
-            str(fp32_path), str(staged), _Frames(clouds[:1]), quant_format=QuantFormat.QDQ,
+            str(fused), str(staged), _Frames(clouds[:1]), quant_format=QuantFormat.QDQ,
             op_types_to_quantize=list(operators) + sorted({n.op_type for n in movement}),
             nodes_to_quantize=[n.name for n in arithmetic + movement], per_channel=True, reduce_range=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax,
             nodes_to_exclude=kept,
-            extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1},
+            extra_options={"WeightSymmetric": True, "QDQOpTypePerChannelSupportToAxis": {"MatMul": 1, "Gemm": 1},
                            "TensorQuantOverrides": overrides},
         )
         model = onnx.load(str(staged))

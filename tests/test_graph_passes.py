@@ -14,7 +14,7 @@ import torch
 from onnx import TensorProto, helper, numpy_helper
 
 from tadp.export.graph_passes import (fold_constant_reshapes, fold_scales_into_matmul_weights,
-                                     squeeze_nonzero_directly)
+                                     matmul_bias_to_gemm, squeeze_nonzero_directly)
 
 
 def exported(module: torch.nn.Module, example: torch.Tensor) -> onnx.ModelProto:
@@ -138,6 +138,50 @@ def test_fold_scales_into_matmul_weights_removes_the_mul_within_float_rounding()
             np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-5)
         np.testing.assert_array_equal(got[1], expected[1])
     assert fold_scales_into_matmul_weights(model) == 0  # nothing left to rewrite
+
+
+class BiasedProducts(torch.nn.Module):
+    """A sparse GEMM's product and bias on rows ``[n, 12]``; the same on a batch of rows ``[2, n, 12]`` (rank 3:
+    no Gemm takes it); and a biased product that is also an output."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(2)
+        self.kernel, self.second, self.batched = (torch.nn.Parameter(torch.randn(12, 5, generator=g))
+                                                  for _ in range(3))
+        self.bias = torch.nn.Parameter(torch.randn(5, generator=g))
+        self.scale = torch.nn.Parameter(torch.rand(5, generator=g) + 0.5)
+        self.row_bias = torch.nn.Parameter(torch.randn(1, 5, generator=g))
+        self.other = torch.nn.Parameter(torch.randn(12, 3, generator=g))
+
+    def forward(self, rows):
+        batch = torch.stack([rows, 2 * rows])
+        shared = rows @ self.other
+        return (torch.relu(rows @ self.kernel + self.bias), rows @ self.second * self.scale + self.row_bias,
+                batch @ self.batched + self.bias, shared + 1.0, shared)
+
+
+def test_matmul_bias_to_gemm_makes_one_gemm_of_a_2d_product_and_its_bias():
+    model = exported(BiasedProducts().eval(), torch.randn(7, 12))
+    assert fold_scales_into_matmul_weights(model) == 1  # as the exporter leaves it: the scale in the kernel
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    matmuls, adds = op_count(model, "MatMul"), op_count(model, "Add")
+    # The first two products (a [C] and a [1, C] bias); not the batch of rank 3, nor the product read twice.
+    assert matmul_bias_to_gemm(model) == 2
+    onnx.checker.check_model(model, full_check=True)
+    assert (op_count(model, "Gemm"), op_count(model, "MatMul"), op_count(model, "Add")) == (2, matmuls - 2, adds - 2)
+    gemms = [n for n in model.graph.node if n.op_type == "Gemm"]
+    assert {n.name for n in gemms} <= {n.name for n in before.graph.node if n.op_type == "MatMul"}
+    biases = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    assert all(biases[n.input[2]].shape == (5,) for n in gemms)
+    rng = np.random.default_rng(3)
+    for x in (rng.standard_normal((40, 12)).astype(np.float32), np.zeros((0, 12), np.float32)):
+        expected, got = run(before, x), run(model, x)
+        for g, e in zip(got, expected):
+            assert g.shape == e.shape
+            np.testing.assert_allclose(g, e, rtol=1e-6, atol=1e-5)
+    assert matmul_bias_to_gemm(model) == 0
 
 
 class SparseKernelGemm(torch.nn.Module):

@@ -143,3 +143,44 @@ def test_elementwise_region_between_quantized_nodes(tmp_path):
     _, model = _save(tmp_path, nodes, inits)
     region = _elementwise_region(model, {"a", "b"})
     assert [n.name for n in region] == ["residual", "sigmoid", "gated", "biased"]
+
+
+def test_a_biased_sparse_gemm_runs_as_one_integer_gemm(tmp_path):
+    """A gather-GEMM's product and bias (``MatMul`` then ``Add``) are quantized as one ``Gemm`` with an int32
+    bias, which onnxruntime runs as one ``QGemm`` (no ``QLinearMatMul`` rounding the product to uint8 before a
+    ``QLinearAdd`` rounds it again); its values stay those of the float graph within int8 steps."""
+    import onnxruntime as ort
+
+    from tadp.export.quantize import quantize_int8
+
+    rng = np.random.default_rng(5)
+    inits = {"w0": rng.normal(size=(4, 16)).astype(np.float32), "b0": rng.normal(size=16).astype(np.float32),
+             "w1": rng.normal(0, 0.25, size=(16, 16)).astype(np.float32),
+             "b1": rng.normal(size=16).astype(np.float32), "w2": rng.normal(size=(16, 3)).astype(np.float32)}
+    nodes = [helper.make_node("MatMul", ["points", "w0"], ["p0"], name="first"),
+             helper.make_node("Add", ["p0", "b0"], ["s0"]), helper.make_node("Relu", ["s0"], ["r0"]),
+             helper.make_node("MatMul", ["r0", "w1"], ["p1"], name="middle"),
+             helper.make_node("Add", ["p1", "b1"], ["s1"]), helper.make_node("Relu", ["s1"], ["r1"]),
+             helper.make_node("MatMul", ["r1", "w2"], ["y"], name="last")]
+    path, _ = _save(tmp_path, nodes, inits)
+    report = quantize_int8(path, tmp_path / "int8.onnx", _clouds() + [rng.normal(size=(80, 4)).astype(np.float32)])
+    assert report.float32_nodes == ["first", "last"] and report.quantized_nodes == {"Gemm": 1}
+    model = onnx.load(str(report.path))
+    gemms = {n.name: n for n in model.graph.node if n.op_type == "Gemm"}
+    assert set(gemms) == {"first", "middle"} and "Add" not in {n.op_type for n in model.graph.node}
+    gemm = gemms["middle"]
+    produced = {n.output[0]: n for n in model.graph.node}
+    assert produced[gemm.input[1]].op_type == "DequantizeLinear" and gemms["first"].input[1] in {
+        i.name for i in model.graph.initializer}  # the float-kept one keeps its float weight
+    initializers = {i.name: i for i in model.graph.initializer}
+    bias = produced[gemm.input[2]]
+    assert bias.op_type == "DequantizeLinear" and initializers[bias.input[0]].data_type == TensorProto.INT32
+    options = ort.SessionOptions()
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    session = ort.InferenceSession(str(report.path), options, providers=["CPUExecutionProvider"])
+    optimized = {n.op_type for n in onnx.load(options.optimized_model_filepath).graph.node}
+    assert "QGemm" in optimized and not optimized & {"QLinearMatMul", "QLinearAdd", "MatMulInteger"}, optimized
+    points = rng.normal(size=(64, 4)).astype(np.float32)
+    reference = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"points": points})[0]
+    got = session.run(None, {"points": points})[0]
+    assert 0 < np.abs(got - reference).max() < 0.05 * np.abs(reference).max()

@@ -226,21 +226,28 @@ def test_int8_file_is_standard_and_keeps_the_integer_plumbing(shipped_onnx, ship
     assert weighted[0].name in kept and calibration["float32_nodes"] == report.float32_nodes
     head_outputs = {n.name for n in fp32.graph.node if n.name.startswith("node_conv2d")} & kept
     assert len(head_outputs) >= 4  # classes, residuals, directions, IoU
-    assert report.quantized_nodes == dict(collections.Counter(n.op_type for n in weighted if n.name not in kept))
+    # Each sparse GEMM and its bias are one Gemm, under the float32 file's MatMul name (matmul_bias_to_gemm).
+    op_of = {n.name: n.op_type for n in model.graph.node}
+    sparse_gemms = [n.name for n in weighted if n.op_type == "MatMul" and op_of[n.name] == "Gemm"]
+    assert len(sparse_gemms) == 12
+    assert report.quantized_nodes == dict(collections.Counter(op_of[n.name] for n in weighted if n.name not in kept))
     # The sparse backbone (its 11 gather-GEMMs after the first) and TFRA are int8; MSFA's scale mappings are not.
-    assert report.quantized_nodes["MatMul"] == 11 and report.quantized_nodes["ConvTranspose"] == 4
+    assert report.quantized_nodes["Gemm"] == 11 and report.quantized_nodes["ConvTranspose"] == 4
     convs = [n for n in weighted if n.op_type == "Conv"]
     assert sum(n.name not in kept for n in convs[:46]) >= 44  # TFRA to its unify convolutions, but a few
     assert all(n.name in kept for n in convs[48:54])  # MSFA's six scale mappings, each reading a product
     # The sparse scope quantizes the gather-GEMMs only.
     sparse = shipped_int8_sparse[1]
-    assert sparse.quantized_nodes == {"MatMul": sum(1 for n in weighted if n.op_type == "MatMul"
-                                                    and n.name not in set(sparse.float32_nodes))}
+    assert sparse.quantized_nodes == {"Gemm": sum(1 for n in sparse_gemms if n not in set(sparse.float32_nodes))}
     assert json.loads(sparse.metadata["tadp.calibration"])["scope"] == "sparse"
-    # Only Q/DQ pairs were added: every other operator (voxelizer, index maps, decoding) is as it was.
+    # Only Q/DQ pairs were added and each sparse GEMM's MatMul and bias Add made one Gemm: every other operator
+    # (voxelizer, index maps, decoding) is as it was.
     ops = collections.Counter(n.op_type for n in model.graph.node
                               if n.op_type not in ("QuantizeLinear", "DequantizeLinear"))
-    assert ops == collections.Counter(n.op_type for n in fp32.graph.node)
+    expected = collections.Counter(n.op_type for n in fp32.graph.node)
+    expected.subtract({"MatMul": 12, "Add": 12})
+    expected["Gemm"] += 12
+    assert ops == +expected
     # Its metadata otherwise is the float32 file's, and the runtime reads it.
     detector = Detector(path, threads=2)
     assert detector.metadata.precision == "int8" and detector.metadata.calibration["frames"] == 10
@@ -276,16 +283,22 @@ def test_int8_boxes_against_float32(shipped_onnx, shipped_int8, kitti_dir):
 def test_boxes_before_nms_against_float32(shipped_onnx, shipped_int8, kitti_dir):
     """What ``make bench`` reports per combination on a trained model: the float32 file's boxes before NMS on
     the real frames, found by OpenVINO f32 with the same scores (to float rounding) and by the int8 file, each at
-    BEV IoU >= 0.5 with its score within the int8 gate's 0.05."""
+    BEV IoU >= 0.5 with its score within the int8 gate's 0.05. The graph keeps the boxes it scores at its
+    threshold or more, so a box within 0.05 of it may fall under it in int8; every other box is found."""
     from tadp.bench.runtimes import pre_nms_agreement
 
     fp32_path, _ = shipped_onnx
     path, _ = shipped_int8
     clouds = _frames(kitti_dir)
     reference = [Detector(fp32_path, threads=2).raw(points) for points in clouds.values()]
-    int8 = pre_nms_agreement(reference, [Detector(path, threads=2).raw(points) for points in clouds.values()])
-    assert int8["total"] >= 20 and int8["matched"] == int8["total"], int8
+    other = [Detector(path, threads=2).raw(points) for points in clouds.values()]
+    int8 = pre_nms_agreement(reference, other)
+    assert int8["total"] >= 20 and int8["matched"] >= 0.9 * int8["total"], int8
     assert 0 < int8["worst_score_difference"] < 0.05
+    clear_of = Detector(fp32_path).metadata.score_threshold + 0.05
+    clear = [tuple(np.asarray(a)[np.asarray(r[1]) >= clear_of] for a in r) for r in reference]
+    above = pre_nms_agreement(clear, other)
+    assert above["total"] >= 10 and above["matched"] == above["total"], above
     if openvino_available():
         openvino = Detector(fp32_path, threads=2, runtime="openvino", precision="f32")
         same = pre_nms_agreement(reference, [openvino.raw(points) for points in clouds.values()])
