@@ -15,7 +15,8 @@ bf16), on the held-out synthetic validation split and on the real KITTI frames:
   square per box parameter and score, and the mean 3-D IoU of the pairs), and the AP40 of the reference's own
   boxes jittered by Gaussian noise of that size (five seeds): the split's AP40 falls by as much for the reference
   moved alike, so a delta above reads against it as the metric's sensitivity to a box moved a few centimetres
-  (AP40's last recall point is reached or missed by a few boxes near IoU 0.7), not as detections lost.
+  (AP40's last recall point is reached or missed by a few boxes near IoU 0.7), not as detections lost; and the
+  same with that noise scaled down (:data:`JITTER_SCALES`): how small a noise the split's AP40 already falls by.
 
 Nothing is tuned here: the score threshold is the file's. The real frames are only measured.
 """
@@ -32,8 +33,8 @@ from tadp.core.evaluation import evaluate_frames, evaluate_pooled
 from tadp.core.geometry import bev_iou
 from tadp.core.kitti import read_points
 
-__all__ = ["Combination", "SplitError", "combinations", "matched_pairs", "matched_share", "box_noise",
-           "jittered_ap40", "compare_runtimes", "to_markdown"]
+__all__ = ["AP40_TOLERANCE", "JITTER_SCALES", "Combination", "SplitError", "combinations", "matched_pairs",
+           "matched_share", "box_noise", "jittered_ap40", "compare_runtimes", "to_markdown"]
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,10 @@ def matched_share(reference: list[tuple], other: list[tuple], min_iou: float = 0
 
 # The box parameters :func:`box_noise` measures, in the boxes' column order, and the score after them.
 BOX_PARAMETERS = ("x", "y", "z", "l", "w", "h", "yaw")
+# Fractions of a combination's box noise that the reference's boxes are also moved by, besides the whole of it.
+JITTER_SCALES = (0.1, 0.25, 0.5)
+# An AP40 delta the issue's int8 target allows; the scaled-noise table counts the seeds that fall by more.
+AP40_TOLERANCE = 1.0
 
 
 def box_noise(reference: list[tuple], other: list[tuple]) -> dict:
@@ -232,8 +237,11 @@ def compare_runtimes(files: dict[str, str | Path], val_dirs: str | Path | list, 
         if row is not ref_row:
             row["box_noise"] = box_noise([ref_val[n] for n in names], [val_pred[n] for n in names])
             if row["box_noise"]["rms"] is not None:
-                row["jittered_reference_ap40"] = jittered_ap40(val_dir, ref_val, names, class_names,
-                                                               row["box_noise"]["rms"])
+                rms = row["box_noise"]["rms"]
+                row["jittered_reference_ap40"] = jittered_ap40(val_dir, ref_val, names, class_names, rms)
+                row["jittered_reference_ap40_scaled"] = {
+                    str(scale): jittered_ap40(val_dir, ref_val, names, class_names,
+                                              {k: v * scale for k, v in rms.items()}) for scale in JITTER_SCALES}
         rows.append(row)
     return {"val_dir": str(val_dir), "val_frames": len(names), "held_out_dirs": [str(s) for s in splits],
             "kitti_dir": str(kitti_dir) if real else None, "threads": threads, "openvino": openvino, "rows": rows,
@@ -275,7 +283,30 @@ def to_markdown(report: dict) -> str:
                          f"{cm('lwh')} | {np.degrees(rms['yaw']):.2f} | {rms['score']:.4f} | "
                          f"{n['mean_iou_3d']:.3f} | "
                          + (f"{min(jittered):.2f}-{max(jittered):.2f} |" if jittered else "- |"))
+        lines += _scaled_noise_table(report, noisy)
     return "\n".join(lines)
+
+
+def _scaled_noise_table(report: dict, noisy: list[dict]) -> list[str]:
+    """The reference's AP40 with its boxes moved by fractions of each combination's noise: lowest-highest over
+    the seeds, and how many seeds fall by more than :data:`AP40_TOLERANCE`."""
+    rows = [r for r in noisy if r.get("jittered_reference_ap40_scaled") and any(r["box_noise"]["rms"].values())]
+    if not rows:
+        return []
+    reference = report["rows"][0]["val"]["3d_AP40_moderate"]
+    scales = list(rows[0]["jittered_reference_ap40_scaled"])
+    lines = ["", "The reference's boxes moved by a fraction of each combination's noise (Gaussian, the same seeds): "
+                 f"AP40 lowest-highest, and the seeds of {len(rows[0]['jittered_reference_ap40'])} that fall more "
+                 f"than {AP40_TOLERANCE:.1f} below the reference's {reference:.2f}:", "",
+             "| file | runtime | precision | " + " | ".join(f"{100 * float(s):.0f} % of its noise" for s in scales)
+             + " | all of it |", "|---|---|---|" + "---|" * (len(scales) + 1)]
+    for r in rows:
+        cells = []
+        for aps in [r["jittered_reference_ap40_scaled"][s] for s in scales] + [r["jittered_reference_ap40"]]:
+            fallen = sum(ap < reference - AP40_TOLERANCE for ap in aps)
+            cells.append(f"{min(aps):.2f}-{max(aps):.2f} ({fallen}/{len(aps)})")
+        lines.append(f"| {r['file']} | {r['runtime']} | {r['precision']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _held_out_table(report: dict) -> list[str]:

@@ -477,3 +477,28 @@ def test_held_out_table_by_hand():
     report["rows"] = [{k: v for k, v in r.items() if k not in ("held_out", "pooled")} for r in report["rows"]]
     assert "held-out synthetic splits" not in to_markdown(report)
 
+
+
+def test_scaled_noise_table_by_hand():
+    """The reference's AP40 with its boxes moved by fractions of a combination's noise: each cell the lowest and
+    highest over the seeds and how many fall more than 1.0 below the reference's; a noiseless row gets none."""
+    from tadp.bench.accuracy import to_markdown
+
+    rms = dict.fromkeys(("x", "y", "z", "l", "w", "h", "yaw", "score"), 0.02)
+    base = {"runtime": "onnxruntime", "precision": "f32", "ms_median": 1.0, "val_matched": [1, 1],
+            "ap40_3d_delta": 0.0}
+    reference = dict(base, file="f32", val={"3d_AP40_moderate": 91.7})
+    noisy = dict(base, file="int8", val={"3d_AP40_moderate": 89.7},
+                 box_noise={"pairs": 10, "rms": rms, "mean_iou_3d": 0.97},
+                 jittered_reference_ap40=[89.5, 89.2, 89.3],
+                 jittered_reference_ap40_scaled={"0.1": [91.7, 91.6, 89.4], "0.5": [90.7, 90.69, 91.62]})
+    still = dict(noisy, file="f32", runtime="openvino", box_noise={"pairs": 10, "rms": dict.fromkeys(rms, 0.0),
+                                                                 "mean_iou_3d": 1.0})
+    report = {"val_dir": "runs/synth/val", "val_frames": 200, "kitti_dir": None, "threads": 2,
+              "rows": [reference, still, noisy]}
+    text = to_markdown(report)
+    assert "the seeds of 3 that fall more than 1.0 below the reference's 91.70" in text
+    assert "| file | runtime | precision | 10 % of its noise | 50 % of its noise | all of it |" in text
+    rows = [line for line in text.split("moved by a fraction")[1].splitlines() if line.startswith("| f32") or
+            line.startswith("| int8")]
+    assert rows == ["| int8 | onnxruntime | f32 | 89.40-91.70 (1/3) | 90.69-91.62 (1/3) | 89.20-89.50 (3/3) |"]
