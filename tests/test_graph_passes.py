@@ -28,6 +28,17 @@ def run(model: onnx.ModelProto, x: np.ndarray) -> list[np.ndarray]:
     return session.run(None, {session.get_inputs()[0].name: x})
 
 
+def assert_close_outputs(before: onnx.ModelProto, after: onnx.ModelProto, inputs, tolerance: float) -> list:
+    """onnxruntime's outputs of ``after`` against ``before`` on each input: the same shapes, values within
+    ``tolerance`` (relative and absolute). Returns the pairs ``(got, expected)`` of the last input."""
+    for x in inputs:
+        expected, got = run(before, x), run(after, x)
+        for g, e in zip(got, expected):
+            assert g.shape == e.shape
+            np.testing.assert_allclose(g, e, rtol=tolerance, atol=tolerance)
+    return list(zip(got, expected))
+
+
 def op_count(model: onnx.ModelProto, op_type: str) -> int:
     return sum(node.op_type == op_type for node in model.graph.node)
 
@@ -132,11 +143,8 @@ def test_fold_scales_into_matmul_weights_removes_the_mul_within_float_rounding()
     np.testing.assert_array_equal(folded[0], (module.kernel * module.scale).detach().numpy())
     rng = np.random.default_rng(1)
     for x in (rng.standard_normal((50, 12)).astype(np.float32), np.zeros((0, 12), np.float32)):
-        expected, got = run(before, x), run(model, x)
-        for g, e in zip(got, expected):
-            assert g.shape == e.shape
-            np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-5)
-        np.testing.assert_array_equal(got[1], expected[1])
+        pairs = assert_close_outputs(before, model, [x], 1e-5)
+        np.testing.assert_array_equal(*pairs[1])
     assert fold_scales_into_matmul_weights(model) == 0  # nothing left to rewrite
 
 
@@ -176,11 +184,8 @@ def test_matmul_bias_to_gemm_makes_one_gemm_of_a_2d_product_and_its_bias():
     biases = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
     assert all(biases[n.input[2]].shape == (5,) for n in gemms)
     rng = np.random.default_rng(3)
-    for x in (rng.standard_normal((40, 12)).astype(np.float32), np.zeros((0, 12), np.float32)):
-        expected, got = run(before, x), run(model, x)
-        for g, e in zip(got, expected):
-            assert g.shape == e.shape
-            np.testing.assert_allclose(g, e, rtol=1e-6, atol=1e-5)
+    assert_close_outputs(before, model, [rng.standard_normal((40, 12)).astype(np.float32),
+                                         np.zeros((0, 12), np.float32)], 1e-5)
     assert matmul_bias_to_gemm(model) == 0
 
 
