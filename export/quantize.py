@@ -273,16 +273,15 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as scratch:
         # The float graph the quantizer reads: the float32 file with each sparse GEMM and its bias one Gemm.
-        graph = onnx.load(str(fp32_path))
-        matmul_bias_to_gemm(graph)
+        matmul_bias_to_gemm(source)
         fused = Path(scratch) / "float32.onnx"
-        onnx.save(graph, str(fused))
+        onnx.save(source, str(fused))
         ranges, maxima = activation_ranges(fused, clouds, method)
-        kept = float_kept_nodes(graph, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
-        arithmetic = [n for n in graph.graph.node if n.op_type in operators and n.name not in kept]
-        movement = _movement_into(graph, arithmetic)
+        kept = float_kept_nodes(source, keep_first, keep_last, maxima if scope == "all" else None, max_spread)
+        arithmetic = [n for n in source.graph.node if n.op_type in operators and n.name not in kept]
+        movement = _movement_into(source, arithmetic)
         if elementwise:
-            movement += _elementwise_region(graph, {n.name for n in arithmetic + movement})
+            movement += _elementwise_region(source, {n.name for n in arithmetic + movement})
         overrides = {name: [{"rmin": np.float32(min(lo, 0.0)), "rmax": np.float32(max(hi, 0.0))}]
                      for name, (lo, hi) in ranges.items()}
         staged = Path(scratch) / "int8.onnx"
