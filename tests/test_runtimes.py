@@ -478,7 +478,6 @@ def test_held_out_table_by_hand():
     assert "held-out synthetic splits" not in to_markdown(report)
 
 
-
 def test_scaled_noise_table_by_hand():
     """The reference's AP40 with its boxes moved by fractions of a combination's noise: each cell the lowest and
     highest over the seeds and how many fall more than 1.0 below the reference's; a noiseless row gets none."""
