@@ -114,7 +114,8 @@ def card_runs(kitti_dir, tmp_path_factory):
     # A second combination, with how far it moves the reference's boxes.
     rms = dict.fromkeys(("x", "y", "z", "l", "w", "h", "yaw", "score"), 0.01)
     int8 = dict(row, file="int8", name="int8 onnxruntime f32", box_noise={"pairs": 1, "rms": rms, "mean_iou_3d": 0.97},
-                jittered_reference_ap40=[89.0, 90.0])
+                jittered_reference_ap40=[89.0, 90.0],
+                jittered_reference_ap40_scaled={"0.1": [90.0, 90.0], "0.25": [89.5, 90.0], "0.5": [89.0, 90.0]})
     (runs / "accuracy.json").write_text(json.dumps({"val_dir": "runs/synth/val", "val_frames": 7,
                                                     "kitti_dir": str(kitti_dir), "threads": 1, "openvino": False,
                                                     "rows": [row, int8], "not_run": {}}))
