@@ -189,6 +189,33 @@ def fold_constant_reshapes(model: onnx.ModelProto) -> int:
     return len(folded)
 
 
+def _column_constant_after_matmul(node, producer: dict, readers: dict, initializers: dict,
+                                  outputs: set) -> tuple[onnx.NodeProto, np.ndarray, onnx.TensorProto] | None:
+    """Where the two-input ``node`` combines ``MatMul(x, W)`` with a per-column constant ``c``, ``W [K, C]`` and
+    ``c [C]`` or ``[1, C]`` both float32 initializers, and nothing else reads the product (nor is it an output):
+    ``(the MatMul, W as an array, c's initializer)``; otherwise None."""
+    for position in (0, 1):
+        matmul = producer.get(node.input[position])
+        constant = initializers.get(node.input[1 - position])
+        if matmul is None or matmul.op_type != "MatMul" or constant is None or matmul.input[1] not in initializers:
+            continue
+        weight, values = numpy_helper.to_array(initializers[matmul.input[1]]), numpy_helper.to_array(constant)
+        if (weight.ndim != 2 or weight.dtype != np.float32 or values.dtype != np.float32
+                or values.shape not in ((weight.shape[1],), (1, weight.shape[1]))):
+            continue
+        if matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+            continue
+        return matmul, weight, constant
+    return None
+
+
+def _drop_initializers_unread(graph: onnx.GraphProto, names: set[str]) -> None:
+    """Remove the initializers of ``names`` that no node reads any more."""
+    used = {name for node in graph.node for name in node.input}
+    for init in [init for init in graph.initializer if init.name in names and init.name not in used]:
+        graph.initializer.remove(init)
+
+
 def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:
     """Rewrite ``Mul(MatMul(x, W), s)``, with ``W [K, C]`` and ``s [C]`` (or ``[1, C]``) both constant, as
     ``MatMul(x, W * s)``. Returns how many Muls were removed.
@@ -204,33 +231,20 @@ def fold_scales_into_matmul_weights(model: onnx.ModelProto) -> int:
     readers, producer = _readers_and_producers(graph)
     removed, replaced = [], set()
     for node in graph.node:
-        if node.op_type != "Mul":
+        found = _column_constant_after_matmul(node, producer, readers, initializers, outputs) \
+            if node.op_type == "Mul" else None
+        if found is None:
             continue
-        for position in (0, 1):
-            matmul = producer.get(node.input[position])
-            scale = initializers.get(node.input[1 - position])
-            if matmul is None or matmul.op_type != "MatMul" or scale is None or matmul.input[1] not in initializers:
-                continue
-            weight = numpy_helper.to_array(initializers[matmul.input[1]])
-            factor = numpy_helper.to_array(scale)
-            if (weight.ndim != 2 or weight.dtype != np.float32 or factor.dtype != np.float32
-                    or factor.shape not in ((weight.shape[1],), (1, weight.shape[1]))):
-                continue
-            if matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
-                continue
-            name = f"{matmul.input[1]}__scaled_by_{scale.name}"
-            graph.initializer.append(numpy_helper.from_array(weight * factor.reshape(-1), name))
-            replaced.update((matmul.input[1], scale.name))
-            matmul.input[1] = name
-            matmul.output[0] = node.output[0]
-            removed.append(node)
-            break
+        matmul, weight, scale = found
+        name = f"{matmul.input[1]}__scaled_by_{scale.name}"
+        graph.initializer.append(numpy_helper.from_array(weight * numpy_helper.to_array(scale).reshape(-1), name))
+        replaced.update((matmul.input[1], scale.name))
+        matmul.input[1] = name
+        matmul.output[0] = node.output[0]
+        removed.append(node)
     for node in removed:
         graph.node.remove(node)
-    used = {name for node in graph.node for name in node.input}
-    unused = [init for init in graph.initializer if init.name in replaced and init.name not in used]
-    for init in unused:
-        graph.initializer.remove(init)
+    _drop_initializers_unread(graph, replaced)
     return len(removed)
 
 
@@ -250,36 +264,26 @@ def matmul_bias_to_gemm(model: onnx.ModelProto) -> int:
     inferred = onnx.shape_inference.infer_shapes(model, data_prop=True).graph
     rank = {v.name: len(v.type.tensor_type.shape.dim) for v in (*inferred.value_info, *inferred.input)
             if v.type.tensor_type.HasField("shape")}
-    rewritten, reshaped = [], set()
+    rewritten, reshaped = 0, set()
     for node in list(graph.node):
-        if node.op_type != "Add":
+        found = _column_constant_after_matmul(node, producer, readers, initializers, outputs) \
+            if node.op_type == "Add" else None
+        if found is None or rank.get(found[0].input[0]) != 2:
             continue
-        for position in (0, 1):
-            matmul = producer.get(node.input[position])
-            bias = initializers.get(node.input[1 - position])
-            if (matmul is None or matmul.op_type != "MatMul" or bias is None or matmul.input[1] not in initializers
-                    or rank.get(matmul.input[0]) != 2):
-                continue
-            weight, shift = initializers[matmul.input[1]], numpy_helper.to_array(bias)
-            if (len(weight.dims) != 2 or weight.data_type != TensorProto.FLOAT or shift.dtype != np.float32
-                    or shift.shape not in ((weight.dims[1],), (1, weight.dims[1]))):
-                continue
-            if matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
-                continue
-            name = bias.name if shift.ndim == 1 else f"{bias.name}__as_vector"
-            if shift.ndim != 1 and name not in initializers:
-                initializers[name] = numpy_helper.from_array(shift.reshape(-1), name)
+        matmul, _, bias = found
+        name = bias.name
+        if len(bias.dims) != 1:
+            name = f"{bias.name}__as_vector"
+            if name not in initializers:
+                initializers[name] = numpy_helper.from_array(numpy_helper.to_array(bias).reshape(-1), name)
                 graph.initializer.append(initializers[name])
                 reshaped.add(bias.name)
-            gemm = helper.make_node("Gemm", [matmul.input[0], matmul.input[1], name], [node.output[0]],
-                                    name=matmul.name)  # the float32 file's name, which metadata quotes
-            index = list(graph.node).index(matmul)
-            graph.node.remove(matmul)
-            graph.node.remove(node)
-            graph.node.insert(index, gemm)
-            rewritten.append(gemm)
-            break
-    used = {name for node in graph.node for name in node.input}
-    for init in [init for init in graph.initializer if init.name in reshaped and init.name not in used]:
-        graph.initializer.remove(init)
-    return len(rewritten)
+        gemm = helper.make_node("Gemm", [matmul.input[0], matmul.input[1], name], [node.output[0]],
+                                name=matmul.name)  # the float32 file's name, which metadata quotes
+        index = list(graph.node).index(matmul)
+        graph.node.remove(matmul)
+        graph.node.remove(node)
+        graph.node.insert(index, gemm)
+        rewritten += 1
+    _drop_initializers_unread(graph, reshaped)
+    return rewritten
