@@ -302,7 +302,8 @@ def quantize_int8(fp32_path: str | Path, out_path: str | Path, clouds: list[np.n
         raise ExportError(f"quantization left non-standard operator domains: {sorted(domains - STANDARD_DOMAINS)}")
     quantized = _quantized_consumers(model)
     if not quantized:
-        raise ExportError("quantization changed no operator (no Conv, ConvTranspose, MatMul or Gemm with a float input)")
+        raise ExportError("quantization changed no operator "
+                          "(no Conv, ConvTranspose, MatMul or Gemm with a float input)")
     record = {**(calibration or {"frames": len(clouds)}), "method": method, "activations": "uint8 per-tensor",
               "weights": "int8 per-channel symmetric, 7-bit", "scope": scope, "operators": list(operators),
               "max_spread": max_spread, "float32_nodes": kept}
